@@ -1,0 +1,190 @@
+"""The ``nmpc-khepera`` command line (DESIGN.md, "CLI contract").
+
+Every user error (unknown name, malformed value, impossible setting) ends in
+one line on stderr naming what was wrong and the valid choices, exit code 2,
+no traceback and no output directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from . import __version__
+from .controllers import CONTROLLERS, make_controller
+from .errors import NmpcKheperaError, ProblemError
+from .loop import run
+from .output import atomic_directory, markdown_table, run_metrics, write_run
+from .plotting import plot_all
+from .problem import PlantKind, Problem, apply_overrides, describe, list_problems, load_problem, parse_vector
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+PROG = "nmpc-khepera"
+_VECTOR_OPTIONS = ("--x0",)  # their values may start with '-', e.g. --x0 -0.04,0.06,3.93
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str):  # noqa: D102 - argparse API
+        self.exit(EXIT_USAGE, f"{PROG}: error: {message} (see {self.prog} --help)\n")
+
+
+def _join_vector_options(argv: Sequence[str]) -> list[str]:
+    """Turn ``--x0 -0.04,…`` into ``--x0=-0.04,…`` so argparse does not read it as an option."""
+    joined: list[str] = []
+    tokens = iter(argv)
+    for token in tokens:
+        if token in _VECTOR_OPTIONS:
+            value = next(tokens, None)
+            joined.append(token if value is None else f"{token}={value}")
+        else:
+            joined.append(token)
+    return joined
+
+
+def _add_problem_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("problem", metavar="PROBLEM", help="problem name (see 'problems') or path to a .py file")
+    parser.add_argument("--plant", choices=[k.value for k in PlantKind], default=None, help="plant to drive")
+    parser.add_argument("--x0", metavar="X,Y,TH", help="initial pose in m, m, rad (negative values allowed)")
+    parser.add_argument(
+        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+        help="override a problem field by dotted path, e.g. horizon.Np=10 (repeatable; see problems --show)",
+    )  # fmt: skip
+    parser.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+    parser.add_argument("--out", metavar="DIR", type=Path, help="output directory")
+    parser.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[],
+                        help="extra folder of problem files (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    parser = _Parser(prog=PROG, description="Estimation and predictive control of a Khepera robot.")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log warnings and details to stderr")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    listing = commands.add_parser("problems", help="list problems, or show one problem's settings")
+    listing.add_argument("--show", metavar="NAME", help="print every settable key of NAME with its value")
+    listing.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[])
+
+    simulate = commands.add_parser("simulate", help="simulate one controller on a problem")
+    _add_problem_options(simulate)
+    simulate.add_argument("--controller", required=True, metavar="NAME", help=f"one of: {', '.join(CONTROLLERS)}")
+    simulate.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
+
+    compare = commands.add_parser("compare", help="overlay several controllers on one problem")
+    _add_problem_options(compare)
+    compare.add_argument("--controllers", required=True, metavar="A,B,...", help=f"from: {', '.join(CONTROLLERS)}")
+
+    demo = commands.add_parser("demo", help="the main job: every controller on the thesis scenarios")
+    demo.add_argument("--out", metavar="DIR", type=Path, default=Path("out"), help="output directory (default out)")
+    return parser
+
+
+def _build_problem(args: argparse.Namespace) -> Problem:
+    problem = load_problem(args.problem, args.problem_dirs)
+    problem = apply_overrides(problem, args.overrides)
+    if args.x0 is not None:
+        problem = dataclasses.replace(problem, x0=parse_vector(args.x0, "--x0", 3))
+    if args.plant is not None:
+        problem = dataclasses.replace(problem, plant=PlantKind(args.plant))
+    return problem
+
+
+def _controller_names(text: str) -> list[str]:
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    if not names:
+        raise ProblemError(f"--controllers: expected a comma-separated list from: {', '.join(CONTROLLERS)}")
+    for name in names:
+        make_controller(name)  # raises with the valid names
+    return names
+
+
+def _simulate_one(problem: Problem, name: str, seed: int) -> tuple:
+    started = time.perf_counter()
+    trajectory, _ = run(problem, name, seed)
+    metrics = run_metrics(problem, name, trajectory)
+    print(f"{problem.name} / {name}: {problem.steps} steps in {time.perf_counter() - started:.2f} s", file=sys.stderr)
+    return trajectory, metrics
+
+
+def _cmd_problems(args: argparse.Namespace) -> int:
+    if args.show:
+        problem = load_problem(args.show, args.problem_dirs)
+        print(f"# {problem.name}: {problem.description}")
+        for key, value in describe(problem):
+            print(f"{key} = {value}")
+        return 0
+    problems = list_problems(args.problem_dirs)
+    width = max(len(p.name) for p in problems)
+    for problem in problems:
+        print(f"{problem.name:<{width}}  {problem.description}")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    problem = _build_problem(args)
+    make_controller(args.controller, problem.controller)  # every check before anything is written
+    out = args.out or Path("out") / f"{problem.name}-{args.controller}"
+    trajectory, metrics = _simulate_one(problem, args.controller, args.seed)
+    metrics["seed"] = args.seed
+    with atomic_directory(out) as scratch:
+        write_run(scratch, trajectory, metrics, f"{problem.name}: {args.controller}")
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(markdown_table([(f"{problem.name} / {args.controller}", metrics)]), end="")
+        print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    problem = _build_problem(args)
+    names = _controller_names(args.controllers)
+    for name in names:
+        make_controller(name, problem.controller)
+    out = args.out or Path("out") / f"{problem.name}-compare"
+    results = [(name, *_simulate_one(problem, name, args.seed)) for name in names]
+    table = markdown_table([(name, metrics) for name, _, metrics in results])
+    with atomic_directory(out) as scratch:
+        for name, trajectory, metrics in results:
+            trajectory.write_csv(scratch / f"trajectory-{name}.csv")
+            (scratch / f"metrics-{name}.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        plot_all([(name, trajectory) for name, trajectory, _ in results], scratch, f"{problem.name}: comparison")
+        (scratch / "comparison.md").write_text(f"# {problem.name}: {problem.description}\n\n{table}")
+    print(table, end="")
+    print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out)
+    return 0
+
+
+_COMMANDS = {"problems": _cmd_problems, "simulate": _cmd_simulate, "compare": _cmd_compare, "demo": _cmd_demo}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``nmpc-khepera``; returns the exit code."""
+    argv = _join_vector_options(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s: %(message)s")
+    try:
+        return _COMMANDS[args.command](args)
+    except NmpcKheperaError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED

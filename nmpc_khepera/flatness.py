@@ -1,0 +1,44 @@
+"""Flat-output maps of the unicycle (thesis §4.1, eq. 33–34, with the errata).
+
+The flat output is the position (x, y). From its first and second time
+derivatives the state and input follow:
+
+* θ = atan2(ẏ, ẋ)  (the thesis prints arctan(y/x) but means the derivatives),
+* v = √(ẋ² + ẏ²),
+* ω = (ẋ ÿ − ẏ ẍ) / (ẋ² + ẏ²).
+
+Policy at the singularity v = 0: below :data:`STANDSTILL_SPEED_M_S` the
+heading is not defined by the derivatives, so the maps return θ = 0 (callers
+that know a better heading, such as a fixed-point reference, supply it) and
+ω = 0. No division by zero happens and no NaN is produced.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+#: Below this speed (m/s) the flat map treats the robot as standing still.
+STANDSTILL_SPEED_M_S = 1e-9
+
+
+def flat_to_unicycle(dx, dy, ddx, ddy):
+    """Heading, speed and turn rate from the flat output's derivatives.
+
+    Parameters
+    ----------
+    dx, dy : casadi.SX or float
+        First time derivatives of x and y, m/s.
+    ddx, ddy : casadi.SX or float
+        Second time derivatives of x and y, m/s².
+
+    Returns
+    -------
+    theta, v, omega : casadi.SX
+        Heading (rad, in (−π, π]), speed (m/s) and turn rate (rad/s).
+    """
+    speed_sq = dx**2 + dy**2
+    moving = speed_sq > STANDSTILL_SPEED_M_S**2
+    theta = ca.if_else(moving, ca.atan2(dy, dx), 0.0)
+    v = ca.sqrt(speed_sq)
+    omega = ca.if_else(moving, (dx * ddy - dy * ddx) / ca.if_else(moving, speed_sq, 1.0), 0.0)
+    return theta, v, omega

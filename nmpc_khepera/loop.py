@@ -1,0 +1,98 @@
+"""The closed loop in simulated time: Problem → Controller → Plant → Controller.
+
+The controller sees the plant's pose (the estimation issue puts an estimator
+in between). A command that is not finite is never applied: the loop logs it
+and stops the robot for that sample (status ``fallback``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+import numpy as np
+
+from .command import Command, Status
+from .controllers.base import Controller
+from .model import UnicycleModel
+from .problem import Problem
+from .trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+#: Called as progress(k, N) after each sample.
+Progress = Callable[[int, int], None]
+
+
+def simulate(problem: Problem, controller: Controller, plant, progress: Progress | None = None) -> Trajectory:
+    """Run ``problem`` in closed loop for ``problem.steps`` samples of ``problem.dt``.
+
+    Parameters
+    ----------
+    problem : Problem
+    controller : Controller
+        Reset here with ``problem``.
+    plant
+        Anything with ``reset(x0)`` and ``apply(command, dt) -> state``.
+    progress : callable, optional
+        ``progress(k, N)`` after each sample, for progress bars.
+
+    Returns
+    -------
+    Trajectory
+        N + 1 rows; the last row's command is the final stop.
+    """
+    steps, dt = problem.steps, problem.dt
+    reference = problem.reference
+    times = dt * np.arange(steps + 1)
+    states = np.empty((steps + 1, 3))
+    commands = np.zeros((steps + 1, 2))
+    solve_times = np.zeros(steps + 1)
+    iterations = np.zeros(steps + 1, dtype=int)
+    statuses = np.empty(steps + 1, dtype=object)
+
+    controller.reset(problem)
+    state = plant.reset(problem.x0)
+    for k in range(steps):
+        states[k] = state
+        started = time.perf_counter()
+        command = controller.step(times[k], state, reference)
+        elapsed = time.perf_counter() - started
+        if not command.is_finite:
+            log.warning("t=%.3f s: %s returned a non-finite command (%s, %s); stopping the robot",
+                        times[k], controller.name, command.v, command.omega)
+            command = Command.stop(Status.FALLBACK, elapsed)
+        commands[k] = command.v, command.omega
+        solve_times[k] = command.info.solve_time_s or elapsed
+        iterations[k] = command.info.iterations
+        statuses[k] = command.info.status.value
+        state = plant.apply(command, dt)
+        if progress is not None:
+            progress(k + 1, steps)
+    states[steps] = state
+    statuses[steps] = Status.STOPPED.value
+
+    sample = reference.sample(times)
+    wheels = UnicycleModel(problem.model.axle_length).wheel_speeds(commands[:, 0], commands[:, 1])
+    return Trajectory(
+        t=times, x=states[:, 0], y=states[:, 1], theta=states[:, 2],
+        x_ref=sample.x, y_ref=sample.y, theta_ref=sample.theta,
+        v=commands[:, 0], omega=commands[:, 1], v_left=wheels[:, 0], v_right=wheels[:, 1],
+        solve_time_s=solve_times, status=statuses, iterations=iterations,
+        v_ref=sample.v, omega_ref=sample.omega,
+    )  # fmt: skip
+
+
+def run(problem: Problem, controller_name: str, seed: int | None = None, progress: Progress | None = None):
+    """Build the named controller and the problem's plant, and simulate.
+
+    Returns
+    -------
+    (Trajectory, Controller)
+    """
+    from .controllers import make_controller
+    from .plant import make_plant
+
+    controller = make_controller(controller_name, problem.controller)
+    return simulate(problem, controller, make_plant(problem, seed), progress), controller

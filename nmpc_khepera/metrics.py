@@ -1,0 +1,61 @@
+"""Scores of a trajectory: the keys of ``metrics.json`` (DESIGN.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .command import Status
+from .model import wrap_angle
+from .trajectory import Trajectory
+
+#: Metrics that depend on the machine, left out when runs are compared for equality.
+TIMING_KEYS = ("solve_time_median_s", "solve_time_p99_s", "solve_time_max_s")
+
+
+def tracking_errors(trajectory: Trajectory) -> dict[str, np.ndarray]:
+    """Per-sample errors: x, y (m), wrapped heading (rad), distance (m) and signed lateral error (m).
+
+    The lateral error is the cross-track error in the reference frame,
+    −sin θ_ref (x − x_ref) + cos θ_ref (y − y_ref).
+    """
+    ex = trajectory.x - trajectory.x_ref
+    ey = trajectory.y - trajectory.y_ref
+    heading = trajectory.theta_ref
+    return {
+        "x": ex,
+        "y": ey,
+        "theta": wrap_angle(trajectory.theta - trajectory.theta_ref),
+        "position": np.hypot(ex, ey),
+        "lateral": -np.sin(heading) * ex + np.cos(heading) * ey,
+    }
+
+
+def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float) -> dict:
+    """The ``metrics.json`` object of a run.
+
+    "Tail" is the second half of the run (t ≥ t_N / 2). Solve-time statistics
+    cover the samples where the controller ran (not the final stop).
+    """
+    errors = tracking_errors(trajectory)
+    position = errors["position"]
+    tail = trajectory.t >= trajectory.t[-1] / 2
+    solved = trajectory.status != Status.STOPPED.value
+    solve_times = trajectory.solve_time_s[solved] if solved.any() else np.zeros(1)
+    statuses, counts = np.unique(trajectory.status.astype(str), return_counts=True)
+    return {
+        "problem": problem,
+        "controller": controller,
+        "plant": plant,
+        "steps": len(trajectory) - 1,
+        "dt": dt,
+        "rms_position_error_m": float(np.sqrt(np.mean(position**2))),
+        "max_position_error_m": float(np.max(position)),
+        "final_position_error_m": float(position[-1]),
+        "final_heading_error_rad": float(errors["theta"][-1]),
+        "final_lateral_error_m": float(errors["lateral"][-1]),
+        "rms_position_error_tail_m": float(np.sqrt(np.mean(position[tail] ** 2))),
+        "solve_time_median_s": float(np.median(solve_times)),
+        "solve_time_p99_s": float(np.percentile(solve_times, 99)),
+        "solve_time_max_s": float(np.max(solve_times)),
+        "status_counts": {str(s): int(c) for s, c in zip(statuses, counts)},
+    }

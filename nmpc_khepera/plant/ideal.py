@@ -1,0 +1,38 @@
+"""The ideal plant: the continuous unicycle with each command held over the sample.
+
+For a held (v, ω) the continuous model (eq. 1) has a closed-form solution,
+which is the arcs map (eq. 10 with R = v/ω, and its exact ω → 0 limit). The
+plant therefore integrates exactly, with the CasADi arcs function.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..command import Command
+from ..model import AXLE_LENGTH_M, Discretisation, UnicycleModel
+
+
+class IdealPlant:
+    """Exact unicycle; the heading is kept continuous (not wrapped).
+
+    Parameters
+    ----------
+    axle_length : float
+        Only used to report wheel speeds, m.
+    """
+
+    def __init__(self, axle_length: float = AXLE_LENGTH_M) -> None:
+        self.model = UnicycleModel(axle_length)
+        self._step = self.model.step(Discretisation.ARCS)
+        self.state = np.zeros(3)
+
+    def reset(self, x0) -> np.ndarray:
+        """Place the robot at pose ``x0`` = (x, y, θ)."""
+        self.state = np.asarray(x0, dtype=float).copy()
+        return self.state.copy()
+
+    def apply(self, command: Command, dt: float) -> np.ndarray:
+        """Hold ``command`` for ``dt`` seconds and return the new pose."""
+        self.state = np.asarray(self._step(self.state, [command.v, command.omega], dt)).ravel()
+        return self.state.copy()

@@ -1,0 +1,418 @@
+"""The Problem: everything that defines one closed-loop run, validated.
+
+A problem is a frozen dataclass. Problems live one per file in the
+repository's ``problems/`` folder (``PROBLEM = Problem(...)``), are found by
+their file stem, and are changed from the command line with ``--set
+KEY=VALUE`` overrides addressed by dotted path (DESIGN.md, "Problems and
+overrides").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import importlib.resources
+import importlib.util
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from .errors import ProblemError, UnknownNameError
+from .model import AXLE_LENGTH_M, MAX_WHEEL_SPEED_M_S
+from .references import Reference
+
+Vector = tuple[float, ...]
+
+
+class PlantKind(enum.Enum):
+    """Which plant the loop drives."""
+
+    IDEAL = "ideal"  # the continuous unicycle, integrated exactly
+
+
+def _finite_vector(name: str, values: Iterable[float], lengths: tuple[int, ...], what: str) -> Vector:
+    vector = tuple(float(v) for v in values)
+    if len(vector) not in lengths:
+        raise ProblemError(f"{name}: expected {what}, got {len(vector)} number(s)")
+    if not all(math.isfinite(v) for v in vector):
+        raise ProblemError(f"{name}: every value must be finite, got {vector}")
+    return vector
+
+
+def _non_negative(name: str, vector: Vector) -> None:
+    if any(v < 0 for v in vector):
+        raise ProblemError(f"{name}: weights must be ≥ 0, got {vector}")
+
+
+@dataclass(frozen=True)
+class Horizon:
+    """Prediction horizon Np and control horizon Nc; û holds Nc + 1 inputs.
+
+    ``dt`` is the controller's prediction step in s; ``None`` means the loop's
+    sample time.
+    """
+
+    Np: int = 6
+    Nc: int = 5
+    dt: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.Np, int) or self.Np < 1:
+            raise ProblemError(f"horizon.Np: must be an integer ≥ 1, got {self.Np}")
+        if not isinstance(self.Nc, int) or not 0 <= self.Nc <= self.Np - 1:
+            raise ProblemError(f"horizon.Nc: must be an integer with 0 ≤ Nc ≤ Np − 1 = {self.Np - 1}, got {self.Nc}")
+        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
+            raise ProblemError(f"horizon.dt: must be > 0 s (or none for the loop's dt), got {self.dt}")
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Cost weights, in SI units.
+
+    Q
+        State-error weights (Qx, Qy, Qθ): 3 numbers for every horizon step, or
+        3·Np numbers ordered step by step (step 1's three, then step 2's, …).
+    Lambda
+        Input weights (Λv, Λω): 2 numbers for every input of û, or 2·(Nc+1).
+    R
+        Input-increment weights (Rv, Rω) on û's successive differences
+        u(k) − u(k−1), u(k+1) − u(k), … (thesis App. A.4); zero gives the
+        thesis's J1.
+    """
+
+    Q: Vector = (1e8, 1e8, 100.0)
+    Lambda: Vector = (1.0, 1e-6)
+    R: Vector = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for name in ("Q", "Lambda", "R"):
+            values = getattr(self, name)
+            if isinstance(values, (int, float)):
+                values = (values,)
+            vector = tuple(float(v) for v in values)
+            if not all(math.isfinite(v) for v in vector):
+                raise ProblemError(f"weights.{name}: every value must be finite, got {vector}")
+            _non_negative(f"weights.{name}", vector)
+            object.__setattr__(self, name, vector)
+        _finite_vector("weights.R", self.R, (2,), "2 numbers (Rv, Rω)")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Actuator limits: |V_l|, |V_r| ≤ wheel_speed (m/s), used by constrained controllers."""
+
+    wheel_speed: float = MAX_WHEEL_SPEED_M_S
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.wheel_speed) and self.wheel_speed > 0):
+            raise ProblemError(f"limits.wheel_speed: must be > 0 m/s, got {self.wheel_speed}")
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """Physical model parameters."""
+
+    axle_length: float = AXLE_LENGTH_M
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.axle_length) and self.axle_length > 0):
+            raise ProblemError(f"model.axle_length: must be > 0 m, got {self.axle_length}")
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One closed-loop scenario.
+
+    Parameters
+    ----------
+    name : str
+        The problem's name (its file stem when loaded from a file).
+    description : str
+        One line shown by ``nmpc-khepera problems``.
+    reference : Reference
+        The trajectory to follow.
+    x0 : tuple of 3 floats
+        Initial pose (x, y, θ) in m, m, rad.
+    dt : float
+        Loop sample time, s.
+    steps : int
+        Number of samples N; the run covers t = 0 … N·dt.
+    horizon, weights, limits, model : see their classes.
+    u0 : tuple of 2 floats
+        Input (v, ω) applied before t = 0 (thesis Table 1: zero).
+    plant : PlantKind
+        The plant the loop drives.
+    controller : dict
+        Controller parameters (``controller.<param>``), checked by the controller.
+    solver : dict
+        Solver options (``solver.<option>``), passed to the solver.
+    """
+
+    name: str
+    reference: Reference
+    description: str = ""
+    x0: Vector = (0.0, 0.0, 0.0)
+    dt: float = 0.01
+    steps: int = 1000
+    horizon: Horizon = field(default_factory=Horizon)
+    weights: Weights = field(default_factory=Weights)
+    limits: Limits = field(default_factory=Limits)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    u0: Vector = (0.0, 0.0)
+    plant: PlantKind = PlantKind.IDEAL
+    controller: dict[str, Any] = field(default_factory=dict)
+    solver: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.reference, Reference):
+            raise ProblemError(f"reference: must be a Reference, got {type(self.reference).__name__}")
+        object.__setattr__(self, "x0", _finite_vector("x0", self.x0, (3,), "3 numbers X,Y,TH"))
+        object.__setattr__(self, "u0", _finite_vector("u0", self.u0, (2,), "2 numbers V,OMEGA"))
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ProblemError(f"dt: must be > 0 s, got {self.dt}")
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ProblemError(f"steps: must be an integer ≥ 1, got {self.steps}")
+        Np, Nc = self.horizon.Np, self.horizon.Nc
+        if len(self.weights.Q) not in (3, 3 * Np):
+            raise ProblemError(f"weights.Q: expected 3 or 3·Np = {3 * Np} numbers, got {len(self.weights.Q)}")
+        if len(self.weights.Lambda) not in (2, 2 * (Nc + 1)):
+            raise ProblemError(
+                f"weights.Lambda: expected 2 or 2·(Nc+1) = {2 * (Nc + 1)} numbers, got {len(self.weights.Lambda)}"
+            )
+        object.__setattr__(self, "plant", PlantKind(self.plant))
+
+    @property
+    def prediction_dt(self) -> float:
+        """The controller's prediction step: ``horizon.dt`` or else ``dt``."""
+        return self.horizon.dt if self.horizon.dt is not None else self.dt
+
+    @property
+    def duration(self) -> float:
+        """Length of the run, s."""
+        return self.steps * self.dt
+
+
+# --------------------------------------------------------------------------
+# --set overrides
+# --------------------------------------------------------------------------
+
+_OPEN_SECTIONS = ("controller", "solver")  # free-form keys, checked by their consumer
+_FIXED_SECTIONS = ("horizon", "weights", "limits", "model", "reference")
+
+
+def parse_value(text: str) -> float | int | Vector | str:
+    """A number, a comma-separated vector of numbers, or else the string itself."""
+    text = text.strip()
+    if "," in text:
+        parts = [p.strip() for p in text.split(",")]
+        try:
+            return tuple(float(p) for p in parts)
+        except ValueError:
+            return text
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def parse_vector(text: str, name: str, length: int) -> Vector:
+    """Parse ``length`` comma-separated numbers (negative values allowed)."""
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        vector = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ProblemError(f"{name}: expected {length} comma-separated numbers, got {text!r}") from None
+    if len(vector) != length:
+        raise ProblemError(f"{name}: expected {length} comma-separated numbers, got {len(vector)} in {text!r}")
+    return vector
+
+
+def _coerce(key: str, hint: Any, text: str) -> Any:
+    """Convert the text of ``--set key=text`` to the type of the field."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
+        if text.strip().lower() in ("none", "null", ""):
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _coerce(key, inner, text)
+    if hint is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise ProblemError(f"{key}: expected an integer, got {text!r}") from None
+    if hint is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise ProblemError(f"{key}: expected a number, got {text!r}") from None
+    if origin is tuple:
+        value = parse_value(text)
+        if isinstance(value, (int, float)):
+            return (float(value),)
+        if isinstance(value, str):
+            raise ProblemError(f"{key}: expected a number or comma-separated numbers, got {text!r}")
+        return value
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        try:
+            return hint(text)
+        except ValueError:
+            choices = ", ".join(m.value for m in hint)
+            raise ProblemError(f"{key}: unknown value {text!r}; valid: {choices}") from None
+    if hint is str:
+        return text
+    raise ProblemError(f"{key}: cannot be set from the command line")
+
+
+def _field_hints(obj: Any) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(obj)}
+    return {name: hint for name, hint in typing.get_type_hints(type(obj)).items() if name in names}
+
+
+def _apply_tree(obj: Any, tree: Mapping[str, Any], prefix: str) -> Any:
+    """Replace the fields of a dataclass in one go, so cross-field checks see all changes."""
+    hints = _field_hints(obj)
+    changes = {}
+    for name, sub in tree.items():
+        key = f"{prefix}{name}"
+        if name not in hints:
+            valid = ", ".join(f"{prefix}{n}" for n in hints)
+            raise UnknownNameError(f"--set: unknown key {key!r}; valid: {valid}")
+        if isinstance(sub, dict):
+            current = getattr(obj, name)
+            if not dataclasses.is_dataclass(current):
+                raise UnknownNameError(f"--set: {key!r} has no sub-keys")
+            changes[name] = _apply_tree(current, sub, f"{key}.")
+        else:
+            changes[name] = _coerce(key, hints[name], sub)
+    return dataclasses.replace(obj, **changes)
+
+
+def apply_overrides(problem: Problem, assignments: Iterable[str]) -> Problem:
+    """Apply ``KEY=VALUE`` overrides (DESIGN.md) and re-validate the problem.
+
+    Raises
+    ------
+    ProblemError
+        A malformed assignment or value, or a value out of range.
+    UnknownNameError
+        A key that does not exist.
+    """
+    tree: dict[str, Any] = {}
+    open_changes: dict[str, dict[str, Any]] = {section: {} for section in _OPEN_SECTIONS}
+    for assignment in assignments:
+        key, sep, text = assignment.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ProblemError(f"--set: expected KEY=VALUE, got {assignment!r}")
+        head, _, rest = key.partition(".")
+        if head in _OPEN_SECTIONS:
+            if not rest:
+                raise ProblemError(f"--set: expected {head}.<name>=VALUE, got {assignment!r}")
+            open_changes[head][rest] = parse_value(text)
+            continue
+        if head in _FIXED_SECTIONS and not rest:
+            raise UnknownNameError(f"--set: {head!r} needs a sub-key, e.g. {head}.<name>; see problems --show")
+        node = tree
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ProblemError(f"--set: {key!r} conflicts with another assignment")
+        node[parts[-1]] = text
+    if "name" in tree or "description" in tree:
+        raise UnknownNameError("--set: 'name' and 'description' cannot be overridden")
+    updated = _apply_tree(problem, tree, "") if tree else problem
+    extra = {section: {**getattr(updated, section), **values} for section, values in open_changes.items() if values}
+    return dataclasses.replace(updated, **extra) if extra else updated
+
+
+def describe(problem: Problem) -> list[tuple[str, str]]:
+    """Every settable key of the problem with its current value, for ``problems --show``."""
+
+    def fmt(value: Any) -> str:
+        if isinstance(value, enum.Enum):
+            return str(value.value)
+        if isinstance(value, tuple):
+            return ",".join(f"{v:g}" for v in value)
+        if isinstance(value, float):
+            return f"{value:g}"
+        return "none" if value is None else str(value)
+
+    rows = [("reference.kind", problem.reference.kind)]
+    rows += [(f"reference.{k}", fmt(v)) for k, v in problem.reference.params().items()]
+    for f in dataclasses.fields(problem):
+        value = getattr(problem, f.name)
+        if f.name in ("name", "description", "reference"):
+            continue
+        if dataclasses.is_dataclass(value):
+            rows += [(f"{f.name}.{sub.name}", fmt(getattr(value, sub.name))) for sub in dataclasses.fields(value)]
+        elif isinstance(value, dict):
+            rows += [(f"{f.name}.{k}", fmt(v)) for k, v in value.items()]
+        else:
+            rows.append((f.name, fmt(value)))
+    return rows
+
+
+# --------------------------------------------------------------------------
+# Finding and loading problems by name
+# --------------------------------------------------------------------------
+
+
+def builtin_problem_dir() -> Path:
+    """The repository's ``problems/`` folder, shipped as ``nmpc_khepera.builtin_problems``."""
+    return Path(str(importlib.resources.files("nmpc_khepera.builtin_problems")))
+
+
+def _problem_files(extra_dirs: Iterable[Path]) -> dict[str, Path]:
+    files: dict[str, Path] = {}
+    # A user's folder shadows the built-in problems of the same name.
+    for directory in [builtin_problem_dir(), *map(Path, extra_dirs)]:
+        if not directory.is_dir():
+            raise ProblemError(f"--problems: {directory} is not a directory")
+        for path in sorted(directory.glob("*.py")):
+            if not path.stem.startswith("_"):
+                files[path.stem] = path
+    return files
+
+
+def _load_file(path: Path) -> Problem:
+    spec = importlib.util.spec_from_file_location(f"nmpc_khepera_problem_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ProblemError(f"problem file {path}: cannot be imported")
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except ProblemError as exc:
+        raise ProblemError(f"problem file {path}: {exc}") from exc
+    except Exception as exc:  # a broken user file: report it in one line
+        raise ProblemError(f"problem file {path}: {type(exc).__name__}: {exc}") from exc
+    problem = getattr(module, "PROBLEM", None)
+    if not isinstance(problem, Problem):
+        raise ProblemError(f"problem file {path}: must define PROBLEM = Problem(...)")
+    return dataclasses.replace(problem, name=path.stem)
+
+
+def list_problems(extra_dirs: Iterable[Path] = ()) -> list[Problem]:
+    """All problems found, sorted by name."""
+    return [_load_file(path) for _, path in sorted(_problem_files(extra_dirs).items())]
+
+
+def load_problem(name: str, extra_dirs: Iterable[Path] = ()) -> Problem:
+    """Load a problem by name (file stem) or by the path of a ``.py`` file."""
+    if name.endswith(".py"):
+        path = Path(name)
+        if not path.is_file():
+            raise UnknownNameError(f"problem: no such file {name!r}")
+        return _load_file(path)
+    files = _problem_files(extra_dirs)
+    if name not in files:
+        raise UnknownNameError(f"problem: unknown name {name!r}; valid: {', '.join(sorted(files))}")
+    return _load_file(files[name])

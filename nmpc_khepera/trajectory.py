@@ -1,0 +1,81 @@
+"""The record of one closed-loop run, and its ``trajectory.csv`` form (DESIGN.md)."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+#: Columns of trajectory.csv, in order; DESIGN.md fixes the first thirteen.
+COLUMNS = (
+    "t", "x", "y", "theta", "x_ref", "y_ref", "theta_ref", "v", "omega", "v_left", "v_right",
+    "solve_time_s", "status", "iterations", "v_ref", "omega_ref",
+)  # fmt: skip
+
+
+@dataclass
+class Trajectory:
+    """Samples k = 0 … N of a run; row 0 is the initial state.
+
+    Row k holds the pose at t_k, the reference at t_k and the command applied
+    from t_k to t_{k+1} (the last row's command is the final stop). Every
+    field is an array with N + 1 entries; lengths in m, angles in rad, speeds
+    in m/s and rad/s, times in s.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+    x_ref: np.ndarray
+    y_ref: np.ndarray
+    theta_ref: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+    v_left: np.ndarray
+    v_right: np.ndarray
+    solve_time_s: np.ndarray
+    status: np.ndarray
+    iterations: np.ndarray
+    v_ref: np.ndarray
+    omega_ref: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Poses, shape (N + 1, 3)."""
+        return np.column_stack([self.x, self.y, self.theta])
+
+    @property
+    def reference_pose(self) -> np.ndarray:
+        """Reference poses, shape (N + 1, 3)."""
+        return np.column_stack([self.x_ref, self.y_ref, self.theta_ref])
+
+    def write_csv(self, path: Path) -> None:
+        """Write ``trajectory.csv`` with the columns of :data:`COLUMNS`."""
+        columns = [getattr(self, name) for name in COLUMNS]
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(COLUMNS)
+            for row in zip(*columns):
+                writer.writerow([value if isinstance(value, str) else f"{value:.12g}" for value in row])
+
+    @classmethod
+    def read_csv(cls, path: Path) -> "Trajectory":
+        """Read a file written by :meth:`write_csv`."""
+        with open(path, newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        data = {}
+        for f in fields(cls):
+            values = [row[f.name] for row in rows]
+            if f.name == "status":
+                data[f.name] = np.array(values, dtype=object)
+            elif f.name == "iterations":
+                data[f.name] = np.array(values, dtype=int)
+            else:
+                data[f.name] = np.array(values, dtype=float)
+        return cls(**data)

@@ -1,0 +1,1 @@
+"""Built-in problems: one file per problem, each defining ``PROBLEM = Problem(...)``."""

@@ -1,6 +1,6 @@
 """Figures of one run or of several runs overlaid (like thesis Fig. 14–23).
 
-All functions take a sequence of ``(label, Trajectory)`` pairs, draw the
+The ``*_figure`` functions build a figure; :func:`plot_all` saves them. All take a sequence of ``(label, Trajectory)`` pairs, draw the
 reference, label every axis with its unit and save a PNG headlessly (Agg).
 """
 
@@ -30,7 +30,7 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def plot_paths(runs: Runs, path: Path, title: str = "") -> Path:
+def path_figure(runs: Runs, title: str = ""):
     """XY paths with the reference (dashed), start (circle) and end (square) markers."""
     fig, ax = plt.subplots(figsize=(6.4, 5.6))
     _, first = runs[0]
@@ -47,7 +47,7 @@ def plot_paths(runs: Runs, path: Path, title: str = "") -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     ax.set_title(title or "path in the plane")
-    return _save(fig, path)
+    return fig
 
 
 def _time_axis(ax, log_time: bool) -> None:
@@ -58,7 +58,7 @@ def _time_axis(ax, log_time: bool) -> None:
     ax.set_xlabel("t [s] (linear to 0.1 s, logarithmic after)" if log_time else "t [s]")
 
 
-def plot_errors(runs: Runs, path: Path, title: str = "", log_time: bool = False) -> Path:
+def errors_figure(runs: Runs, title: str = "", log_time: bool = False):
     """x, y and wrapped heading errors against time; zero error drawn as the reference."""
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7.0, 7.0))
     for label, run in runs:
@@ -73,10 +73,10 @@ def plot_errors(runs: Runs, path: Path, title: str = "", log_time: bool = False)
     axes[0].legend(fontsize=8, loc="best")
     _time_axis(axes[-1], log_time)
     axes[0].set_title(title or "tracking errors")
-    return _save(fig, path)
+    return fig
 
 
-def plot_inputs(runs: Runs, path: Path, title: str = "", log_time: bool = False) -> Path:
+def inputs_figure(runs: Runs, title: str = "", log_time: bool = False):
     """Commanded v and ω against time, with the reference's own v and ω (dashed)."""
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7.0, 5.4))
     _, first = runs[0]
@@ -92,7 +92,7 @@ def plot_inputs(runs: Runs, path: Path, title: str = "", log_time: bool = False)
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, loc="best")
     axes[0].set_title(title or "inputs")
-    return _save(fig, path)
+    return fig
 
 
 #: File names written by :func:`plot_all`.
@@ -102,8 +102,9 @@ FIGURES = ("path.png", "errors.png", "inputs.png")
 def plot_all(runs: Runs, directory: Path, title: str = "", log_time: bool = False) -> list[Path]:
     """Write every figure of :data:`FIGURES` into ``directory``; ``log_time`` for time plots."""
     directory = Path(directory)
-    return [
-        plot_paths(runs, directory / "path.png", title),
-        plot_errors(runs, directory / "errors.png", title, log_time),
-        plot_inputs(runs, directory / "inputs.png", title, log_time),
-    ]
+    figures = (
+        path_figure(runs, title),
+        errors_figure(runs, title, log_time),
+        inputs_figure(runs, title, log_time),
+    )
+    return [_save(fig, directory / name) for fig, name in zip(figures, FIGURES)]

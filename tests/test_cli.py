@@ -1,0 +1,131 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from nmpc_khepera.cli import main
+from nmpc_khepera.loop import run
+from nmpc_khepera.metrics import TIMING_KEYS
+from nmpc_khepera.output import run_metrics
+from nmpc_khepera.problem import apply_overrides, load_problem
+
+
+def invoke(capsys, *argv):
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse's own exits
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_problems_lists_names_with_descriptions(capsys, in_tmp):
+    code, out, _ = invoke(capsys, "problems")
+    assert code == 0
+    lines = dict(line.split(None, 1) for line in out.splitlines())
+    assert {"sine", "x_axis", "y_axis", "circle", "figure_eight"} <= set(lines)
+
+
+def test_problems_show_prints_every_key(capsys):
+    code, out, _ = invoke(capsys, "problems", "--show", "x_axis")
+    assert code == 0
+    assert "horizon.Np = 10" in out and "weights.Q = 1e+10,1e+10,10000" in out and "reference.speed = 0.05" in out
+
+
+def test_simulate_writes_the_contract_files(capsys, in_tmp):
+    code, out, err = invoke(capsys, "simulate", "x_axis", "--controller", "lmpc-thetaref", "--set", "steps=40")
+    assert code == 0, err
+    folder = in_tmp / "out" / "x_axis-lmpc-thetaref"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "errors.png", "inputs.png", "metrics.json", "path.png", "trajectory.csv"]  # fmt: skip
+    metrics = json.loads((folder / "metrics.json").read_text())
+    for key in ("problem", "controller", "plant", "steps", "dt", "rms_position_error_m", "max_position_error_m",
+                "final_position_error_m", "final_heading_error_rad", "final_lateral_error_m",
+                "rms_position_error_tail_m", "solve_time_median_s", "solve_time_p99_s", "solve_time_max_s"):
+        assert key in metrics
+    assert metrics["steps"] == 40 and metrics["plant"] == "ideal"
+    assert "| x_axis / lmpc-thetaref |" in out
+    assert [p.name for p in in_tmp.iterdir()] == ["out"]  # no scratch left behind
+
+
+def test_simulate_json_is_one_object_equal_to_the_api(capsys, in_tmp):
+    code, out, _ = invoke(capsys, "simulate", "sine", "--controller", "lmpc-thetaref", "--json",
+                          "--x0", "-0.04,0.06,3.93", "--set", "steps=60", "--out", "run1")
+    assert code == 0
+    metrics = json.loads(out)  # stdout holds exactly one JSON object
+    problem = apply_overrides(load_problem("sine"), ["steps=60", "x0=-0.04,0.06,3.93"])
+    trajectory, _ = run(problem, "lmpc-thetaref")
+    expected = run_metrics(problem, "lmpc-thetaref", trajectory)
+    for key, value in expected.items():
+        if key not in TIMING_KEYS:
+            assert metrics[key] == value, key
+
+
+def test_x0_equals_form_and_negative_values(capsys, in_tmp):
+    code, out, _ = invoke(capsys, "simulate", "sine", "--controller", "lmpc-thetaref", "--json",
+                          "--x0=-0.04,0.06,3.93", "--set", "steps=3")
+    assert code == 0
+    rows = (in_tmp / "out" / "sine-lmpc-thetaref" / "trajectory.csv").read_text().splitlines()
+    assert rows[1].split(",")[1:4] == ["-0.04", "0.06", "3.93"]
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["simulate", "nosuch", "--controller", "lmpc-thetaref"], "unknown name 'nosuch'; valid:"),
+        (["simulate", "sine", "--controller", "magic"], "unknown name 'magic'; valid: lmpc-thetaref"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "horizon.Nx=3"], "unknown key 'horizon.Nx'"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "controller.gain=3"], "controller.gain"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "dt=abc"], "dt: expected a number"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "weights.Q=1,,2"], "weights.Q"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--x0", "1,a,2"], "--x0: expected 3"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--x0", "1,2"], "--x0: expected 3"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "horizon.Np=0"], "horizon.Np: must be"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "horizon.Nc=6"], "0 ≤ Nc ≤ Np − 1 = 5"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "horizon.Nc=-1"], "horizon.Nc"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "dt=0"], "dt: must be > 0"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "dt=-1"], "dt: must be > 0"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "steps=0"], "steps: must be an integer ≥ 1"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--plant", "moon"], "invalid choice: 'moon'"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--seed", "x"], "--seed"),
+        (["simulate", "sine"], "--controller"),
+        (["compare", "sine", "--controllers", "lmpc-thetaref,magic"], "unknown name 'magic'"),
+        (["problems", "--show", "nosuch"], "unknown name 'nosuch'"),
+        (["frobnicate"], "invalid choice"),
+    ],
+)
+def test_user_errors_are_one_line_exit_2_and_write_nothing(capsys, in_tmp, args, needle):
+    code, out, err = invoke(capsys, *args, "--out", "result") if args[0] in ("simulate", "compare") else invoke(
+        capsys, *args)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert needle in lines[0]
+    assert "Traceback" not in err
+    assert list(in_tmp.iterdir()) == []
+
+
+def test_compare_writes_overlays_and_table(capsys, in_tmp):
+    code, out, _ = invoke(capsys, "compare", "sine", "--controllers", "lmpc-thetaref", "--set", "steps=30",
+                          "--out", "cmp/sine")
+    assert code == 0
+    folder = in_tmp / "cmp" / "sine"
+    names = {p.name for p in folder.iterdir()}
+    assert {"path.png", "errors.png", "inputs.png", "comparison.md", "trajectory-lmpc-thetaref.csv"} <= names
+    assert "| lmpc-thetaref |" in (folder / "comparison.md").read_text()
+    assert "| lmpc-thetaref |" in out
+
+
+def test_module_and_console_script_entry_points(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "nmpc_khepera", "--help"], capture_output=True, text=True,
+                            cwd=tmp_path)
+    assert result.returncode == 0 and "simulate" in result.stdout
+    script = Path(sys.executable).parent / "nmpc-khepera"
+    result = subprocess.run([str(script), "problems"], capture_output=True, text=True, cwd=tmp_path)
+    assert result.returncode == 0 and "x_axis" in result.stdout
+    result = subprocess.run([str(script), "simulate", "nope", "--controller", "lmpc-thetaref"],
+                            capture_output=True, text=True, cwd=tmp_path)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,143 @@
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from nmpc_khepera.model import (
+    AXLE_LENGTH_M,
+    MAX_WHEEL_SPEED_M_S,
+    Discretisation,
+    UnicycleModel,
+    wrap_angle,
+)
+
+MODEL = UnicycleModel()
+RNG = np.random.default_rng(1)
+
+
+def random_cases(count=20):
+    states = RNG.uniform([-1, -1, -4], [1, 1, 4], size=(count, 3))
+    inputs = RNG.uniform([-0.5, -3], [0.5, 3], size=(count, 2))
+    return states, inputs
+
+
+def numpy_rhs(x, u):
+    return np.array([u[0] * np.cos(x[2]), u[0] * np.sin(x[2]), u[1]])
+
+
+def exact_solution(x, u, h):
+    """Closed-form solution of eq. 1 for a held input (independent of the CasADi code)."""
+    v, w = u
+    if abs(w * h) < 1e-5:
+        # R (sin θ⁺ − sin θ) cancels catastrophically here; use its expansion in ω (error ~ v ω² h³).
+        c, s = np.cos(x[2]), np.sin(x[2])
+        return x + np.array([v * h * c - v * w * h**2 / 2 * s, v * h * s + v * w * h**2 / 2 * c, w * h])
+    R = v / w
+    th1 = x[2] + w * h
+    return np.array([x[0] + R * (np.sin(th1) - np.sin(x[2])), x[1] - R * (np.cos(th1) - np.cos(x[2])), th1])
+
+
+def test_rhs_matches_numpy():
+    for x, u in zip(*random_cases()):
+        np.testing.assert_allclose(np.asarray(MODEL.rhs(x, u)).ravel(), numpy_rhs(x, u), rtol=0, atol=1e-12)
+
+
+def test_euler_matches_numpy():
+    for x, u in zip(*random_cases()):
+        h = 0.01
+        expected = x + h * numpy_rhs(x, u)
+        got = np.asarray(MODEL.step(Discretisation.EULER)(x, u, h)).ravel()
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def test_rk4_matches_numpy_rk4():
+    for x, u in zip(*random_cases()):
+        h = 0.1
+        k1 = numpy_rhs(x, u)
+        k2 = numpy_rhs(x + h / 2 * k1, u)
+        k3 = numpy_rhs(x + h / 2 * k2, u)
+        k4 = numpy_rhs(x + h * k3, u)
+        expected = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        got = np.asarray(MODEL.step(Discretisation.RK4)(x, u, h)).ravel()
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("omega", [2.0, -1.3, 1e-4, 1e-9, 0.0])
+def test_arcs_equal_exact_solution_for_held_input(omega):
+    x = np.array([0.1, -0.2, 0.7])
+    u = np.array([0.3, omega])
+    h = 0.5
+    got = np.asarray(MODEL.step(Discretisation.ARCS)(x, u, h)).ravel()
+    np.testing.assert_allclose(got, exact_solution(x, u, h), rtol=0, atol=1e-12)
+    ode = solve_ivp(lambda t, s: numpy_rhs(s, u), (0, h), x, method="DOP853", rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(got, ode.y[:, -1], rtol=0, atol=1e-11)
+
+
+def test_arcs_limit_is_continuous_through_zero_turn_rate():
+    x = np.array([0.0, 0.0, 0.3])
+    step = MODEL.step(Discretisation.ARCS)
+    values = [np.asarray(step(x, [0.2, w], 0.1)).ravel() for w in (-1e-3, -1e-6, 0.0, 1e-6, 1e-3)]
+    for w, value in zip((-1e-3, -1e-6, 0.0, 1e-6, 1e-3), values):
+        np.testing.assert_allclose(value, exact_solution(x, np.array([0.2, w]), 0.1), atol=1e-15)
+
+
+def _one_step_error(method, h):
+    x = np.array([0.0, 0.0, 0.4])
+    u = np.array([0.2, 1.5])
+    return np.linalg.norm(np.asarray(MODEL.step(method)(x, u, h)).ravel() - exact_solution(x, u, h))
+
+
+@pytest.mark.parametrize(("method", "order"), [(Discretisation.EULER, 2), (Discretisation.RK4, 5)])
+def test_local_error_order(method, order):
+    steps = np.array([0.08, 0.04, 0.02, 0.01])
+    errors = np.array([_one_step_error(method, h) for h in steps])
+    slope = np.polyfit(np.log(steps), np.log(errors), 1)[0]
+    assert slope == pytest.approx(order, abs=0.1)
+
+
+@pytest.mark.parametrize("method", list(Discretisation))
+def test_jacobians_match_central_differences(method):
+    jac = MODEL.jacobians(method)
+    step = MODEL.step(method)
+    for x, u in zip(*random_cases(5)):
+        A, B = (np.asarray(m) for m in jac(x, u, 0.05))
+        eps = 1e-6
+        A_fd = np.column_stack([
+            (np.asarray(step(x + eps * e, u, 0.05)) - np.asarray(step(x - eps * e, u, 0.05))).ravel() / (2 * eps)
+            for e in np.eye(3)
+        ])
+        B_fd = np.column_stack([
+            (np.asarray(step(x, u + eps * e, 0.05)) - np.asarray(step(x, u - eps * e, 0.05))).ravel() / (2 * eps)
+            for e in np.eye(2)
+        ])
+        np.testing.assert_allclose(A, A_fd, atol=1e-8)
+        np.testing.assert_allclose(B, B_fd, atol=1e-8)
+
+
+def test_euler_input_jacobian_is_thesis_B_matrix():
+    theta, h = 0.9, 0.01
+    _, B = MODEL.jacobians(Discretisation.EULER)([0, 0, theta], [0, 0], h)
+    expected = np.array([[h * np.cos(theta), 0], [h * np.sin(theta), 0], [0, h]])  # eq. 8c
+    np.testing.assert_allclose(np.asarray(B), expected, atol=1e-15)
+
+
+def test_wheel_maps_are_eq_9_and_inverse():
+    v_left, v_right = 0.03, 0.08
+    v, omega = np.asarray(MODEL.wheels_to_unicycle([v_left, v_right])).ravel()
+    assert v == pytest.approx((v_right + v_left) / 2, abs=1e-15)
+    assert omega == pytest.approx((v_right - v_left) / AXLE_LENGTH_M, abs=1e-12)
+    wheels = MODEL.wheel_speeds([v], [omega])
+    np.testing.assert_allclose(wheels, [[v_left, v_right]], atol=1e-15)
+
+
+def test_khepera_constants():
+    assert AXLE_LENGTH_M == 0.053
+    assert MAX_WHEEL_SPEED_M_S == pytest.approx(127 * 0.008)
+
+
+def test_wrap_angle_range():
+    angles = np.array([-3 * np.pi, -np.pi, 0.0, np.pi, 3 * np.pi, 7.0, -7.0])
+    wrapped = wrap_angle(angles)
+    assert np.all(wrapped > -np.pi) and np.all(wrapped <= np.pi)
+    np.testing.assert_allclose(np.cos(wrapped), np.cos(angles), atol=1e-12)
+    np.testing.assert_allclose(np.sin(wrapped), np.sin(angles), atol=1e-12)
+    assert wrapped[1] == np.pi and wrapped[3] == np.pi

@@ -1,0 +1,33 @@
+import matplotlib.pyplot as plt
+
+from nmpc_khepera.loop import run
+from nmpc_khepera.plotting import FIGURES, errors_figure, inputs_figure, path_figure, plot_all
+from nmpc_khepera.problem import apply_overrides, load_problem
+
+
+def runs():
+    trajectory, _ = run(apply_overrides(load_problem("sine"), ["steps=50"]), "lmpc-thetaref")
+    return [("a", trajectory), ("b", trajectory)]
+
+
+def test_figures_have_units_legends_and_reference():
+    data = runs()
+    fig = path_figure(data)
+    (ax,) = fig.axes
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels[:3] == ["reference", "a", "b"] and "start" in labels and "end" in labels
+    fig = errors_figure(data, log_time=True)
+    assert [a.get_ylabel() for a in fig.axes] == ["x − x_ref [mm]", "y − y_ref [mm]", "θ − θ_ref [rad]"]
+    assert fig.axes[-1].get_xlabel().startswith("t [s]") and fig.axes[-1].get_xscale() == "symlog"
+    fig = inputs_figure(data)
+    assert [a.get_ylabel() for a in fig.axes] == ["v [m/s]", "ω [rad/s]"]
+    assert "reference" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    plt.close("all")
+
+
+def test_plot_all_writes_pngs(tmp_path):
+    paths = plot_all(runs(), tmp_path, "title")
+    assert [p.name for p in paths] == list(FIGURES)
+    for path in paths:
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,153 @@
+import dataclasses
+import math
+import pickle
+import textwrap
+
+import pytest
+
+from nmpc_khepera.errors import ProblemError, UnknownNameError
+from nmpc_khepera.problem import (
+    Horizon,
+    PlantKind,
+    Problem,
+    Weights,
+    apply_overrides,
+    describe,
+    list_problems,
+    load_problem,
+    parse_value,
+    parse_vector,
+)
+from nmpc_khepera.references import Sine
+
+BUILTIN = {"sine", "x_axis", "y_axis", "circle", "figure_eight"}
+
+
+def test_builtin_problems_found_from_any_directory(in_tmp):
+    names = {p.name for p in list_problems()}
+    assert BUILTIN <= names
+    assert all(p.description for p in list_problems())
+
+
+def test_load_by_name_sets_name_from_file_stem():
+    problem = load_problem("x_axis")
+    assert problem.name == "x_axis"
+    assert problem.horizon == Horizon(10, 9)
+    assert problem.dt == 0.01 and problem.steps == 1000
+
+
+def test_unknown_problem_lists_valid_names():
+    with pytest.raises(UnknownNameError, match="unknown name 'nope'; valid: .*sine"):
+        load_problem("nope")
+
+
+def test_user_folder_and_path(tmp_path):
+    (tmp_path / "mine.py").write_text(textwrap.dedent("""
+        from nmpc_khepera.problem import Problem
+        from nmpc_khepera.references import Circle
+        PROBLEM = Problem(name="ignored", description="my circle", reference=Circle(radius=0.1), steps=10)
+    """))
+    assert load_problem("mine", [tmp_path]).reference.radius == 0.1
+    assert load_problem(str(tmp_path / "mine.py")).name == "mine"
+    assert "mine" in {p.name for p in list_problems([tmp_path])}
+
+
+def test_broken_problem_file_is_one_clear_error(tmp_path):
+    (tmp_path / "bad.py").write_text("PROBLEM = 3\n")
+    with pytest.raises(ProblemError, match="must define PROBLEM"):
+        load_problem(str(tmp_path / "bad.py"))
+    (tmp_path / "worse.py").write_text("import nonexistent_module_xyz\n")
+    with pytest.raises(ProblemError, match="ModuleNotFoundError"):
+        load_problem(str(tmp_path / "worse.py"))
+
+
+def test_overrides_of_every_documented_key():
+    base = load_problem("sine")
+    changed = apply_overrides(base, [
+        "dt=0.02", "steps=50", "horizon.Np=3", "horizon.Nc=2", "horizon.dt=0.05",
+        "weights.Q=1,2,3", "weights.Lambda=4,5", "weights.R=0.1,0.2", "limits.wheel_speed=0.5",
+        "reference.speed=0.1", "controller.alpha=3", "solver.max_iter=10", "x0=-0.04,0.06,3.93",
+        "plant=ideal", "model.axle_length=0.06",
+    ])  # fmt: skip
+    assert (changed.dt, changed.steps) == (0.02, 50)
+    assert changed.horizon == Horizon(3, 2, 0.05)
+    assert changed.weights == Weights((1, 2, 3), (4, 5), (0.1, 0.2))
+    assert changed.limits.wheel_speed == 0.5
+    assert changed.reference == Sine(speed=0.1)
+    assert changed.controller == {"alpha": 3} and changed.solver == {"max_iter": 10}
+    assert changed.x0 == (-0.04, 0.06, 3.93)
+    assert changed.plant is PlantKind.IDEAL and changed.model.axle_length == 0.06
+    assert base.horizon == Horizon(6, 5)  # the original is untouched
+
+
+def test_per_step_q_needs_three_times_np():
+    base = load_problem("sine")  # Np = 6
+    assert len(apply_overrides(base, ["weights.Q=" + ",".join(["1"] * 18)]).weights.Q) == 18
+    with pytest.raises(ProblemError, match=r"weights\.Q: expected 3 or 3·Np = 18 numbers, got 4"):
+        apply_overrides(base, ["weights.Q=1,2,3,4"])
+
+
+@pytest.mark.parametrize(
+    ("assignment", "pattern"),
+    [
+        ("horizon.Np=0", r"horizon\.Np: must be an integer ≥ 1"),
+        ("horizon.Nc=6", r"horizon\.Nc: .*0 ≤ Nc ≤ Np − 1 = 5, got 6"),
+        ("horizon.Nc=-1", r"horizon\.Nc"),
+        ("horizon.Np=2.5", r"horizon\.Np: expected an integer"),
+        ("dt=0", r"dt: must be > 0 s"),
+        ("dt=-0.01", r"dt: must be > 0 s"),
+        ("dt=fast", r"dt: expected a number, got 'fast'"),
+        ("steps=0", r"steps: must be an integer ≥ 1"),
+        ("weights.Q=1,x,3", r"weights\.Q: expected a number or comma-separated numbers"),
+        ("weights.Lambda=-1,1", r"weights\.Lambda: weights must be ≥ 0"),
+        ("limits.wheel_speed=0", r"limits\.wheel_speed: must be > 0"),
+        ("x0=1,2", r"x0: expected 3 numbers"),
+        ("plant=moon", r"plant: unknown value 'moon'; valid: ideal"),
+        ("reference.period=0", r"reference\.period: must be > 0"),
+        ("noequals", r"expected KEY=VALUE"),
+    ],
+)
+def test_bad_values_name_the_field(assignment, pattern):
+    with pytest.raises(ProblemError, match=pattern):
+        apply_overrides(load_problem("sine"), [assignment])
+
+
+@pytest.mark.parametrize("key", ["horizon.Nq=1", "foo=1", "reference.radius=1", "weights=1", "name=x"])
+def test_unknown_keys_list_the_valid_ones(key):
+    with pytest.raises(UnknownNameError, match="--set"):
+        apply_overrides(load_problem("sine"), [key])
+
+
+def test_horizon_overrides_are_applied_together():
+    # Np=2 alone would violate Nc=5; together with Nc=1 it is valid.
+    problem = apply_overrides(load_problem("sine"), ["horizon.Np=2", "horizon.Nc=1"])
+    assert problem.horizon == Horizon(2, 1)
+
+
+def test_parse_helpers():
+    assert parse_value("3") == 3 and parse_value("2.5") == 2.5
+    assert parse_value("-1,2e-3") == (-1.0, 0.002)
+    assert parse_value("ipopt") == "ipopt"
+    assert parse_vector("-0.04,0.06,3.93", "--x0", 3) == (-0.04, 0.06, 3.93)
+    with pytest.raises(ProblemError, match="--x0: expected 3 comma-separated numbers"):
+        parse_vector("1,2", "--x0", 3)
+
+
+def test_describe_lists_every_key_with_value():
+    problem = apply_overrides(load_problem("x_axis"), ["controller.k=2"])
+    keys = dict(describe(problem))
+    for key in ("dt", "steps", "x0", "horizon.Np", "horizon.Nc", "horizon.dt", "weights.Q", "weights.Lambda",
+                "weights.R", "limits.wheel_speed", "reference.kind", "reference.speed", "reference.heading",
+                "controller.k", "plant"):
+        assert key in keys
+    assert keys["horizon.Np"] == "10" and keys["reference.kind"] == "line"
+    assert keys["weights.Q"] == "1e+10,1e+10,10000"
+
+
+def test_problem_validates_and_pickles():
+    problem = Problem(name="p", reference=Sine(), horizon=Horizon(4, 3), weights=Weights(Q=(1.0,) * 12))
+    assert pickle.loads(pickle.dumps(problem)) == problem
+    assert problem.prediction_dt == problem.dt
+    assert problem.duration == pytest.approx(problem.steps * problem.dt)
+    with pytest.raises(ProblemError, match="x0: every value must be finite"):
+        dataclasses.replace(problem, x0=(0, math.nan, 0))

@@ -1,0 +1,28 @@
+import pytest
+
+from nmpc_khepera import thesis
+
+
+def test_weight_conversion_to_si():
+    # 1 mm² error weighted 1 equals 1e-6 m² weighted 1e6; θ is unit-free.
+    assert thesis.q_to_si((1, 2, 3)) == (1e6, 2e6, 3.0)
+    # ω of 1 rad/ms is 1000 rad/s: the weight scales by 1e-6; v (mm/ms = m/s) is unchanged.
+    assert thesis.lambda_to_si((1, 1)) == (1.0, 1e-6)
+
+
+def test_q_cases_of_table_2():
+    assert thesis.q_case("A", 6) == (1e6, 1e6, 1.0)
+    assert thesis.q_case("C", 6) == (1e10, 1e10, 1e4)
+    assert thesis.q_case("E", 6) == (50e6, 1000e6, 10.0)
+    d = thesis.q_case("D", 4)
+    assert len(d) == 12
+    # Horizon step i = 0 … Np−1 weighs 100·(Np − i): nearest 400, last 100.
+    assert d[:3] == (400e6, 400e6, 400.0)
+    assert d[-3:] == (100e6, 100e6, 100.0)
+    with pytest.raises(ValueError, match="Q case"):
+        thesis.q_case("F", 4)
+
+
+def test_initial_states_in_metres():
+    assert thesis.INITIAL_STATES["A"][:2] == (0.060, 0.040)
+    assert thesis.HORIZON_CASES == {"A": (2, 1), "B": (6, 5), "C": (10, 9), "D": (10, 1)}

@@ -15,9 +15,10 @@ from .plotting import plot_all
 from .problem import list_problems, load_problem
 
 
-def _overlay(out: Path, problem_name: str, controller: str, variants: dict[str, dict], title: str, log_time=False) -> list:
+def _overlay(out: Path, problem_name: str, controller: str, variants: dict[str, dict], title: str,
+             log_time: bool = False, steps: int | None = None) -> list:
     """Run ``problem_name`` once per variant (field replacements) and overlay the runs."""
-    base = load_problem(problem_name)
+    base = _shortened(load_problem(problem_name), steps)
     results = []
     for label, changes in variants.items():
         problem = dataclasses.replace(base, **changes)
@@ -30,11 +31,18 @@ def _overlay(out: Path, problem_name: str, controller: str, variants: dict[str, 
     return [(f"{problem_name} {label}", metrics) for label, _, metrics in results]
 
 
-def run_demo(out: Path) -> str:
-    """Write every run into ``out`` and return (and print) the Markdown summary."""
+def _shortened(problem, steps: int | None):
+    return problem if steps is None else dataclasses.replace(problem, steps=steps)
+
+
+def run_demo(out: Path, steps: int | None = None) -> str:
+    """Write every run into ``out`` and return (and print) the Markdown summary.
+
+    ``steps`` shortens every run (a smoke test); ``None`` runs the problems as defined.
+    """
     out = Path(out)
     rows = []
-    problems = list_problems()
+    problems = [_shortened(problem, steps) for problem in list_problems()]
     jobs = [(problem, name) for problem in problems for name in CONTROLLERS]
     started = time.perf_counter()
     for index, (problem, name) in enumerate(jobs, 1):
@@ -48,7 +56,7 @@ def run_demo(out: Path) -> str:
     # Thesis Fig. 20–21 (Table 5): the θ_ref-based F freezes the lateral error on the x axis.
     initial_states = {f"x0 case {case}": {"x0": x0} for case, x0 in thesis.INITIAL_STATES.items()}
     rows += _overlay(out / "thesis_table5_x_axis", "x_axis", "lmpc-thetaref", initial_states,
-                     "Table 5: x-axis reference, four initial states (lmpc-thetaref)", log_time=True)
+                     "Table 5: x-axis reference, four initial states (lmpc-thetaref)", log_time=True, steps=steps)
     print("[table 5] x_axis, four initial states", file=sys.stderr)
     # Thesis §6.2 (Table 3): longer horizons track the sine better.
     horizons = {
@@ -56,7 +64,7 @@ def run_demo(out: Path) -> str:
         for Np, Nc in thesis.HORIZON_CASES.values()
     }
     rows += _overlay(out / "thesis_table3_sine", "sine", "lmpc-thetaref", horizons,
-                     "Table 3: sine reference, horizon cases (lmpc-thetaref)")
+                     "Table 3: sine reference, horizon cases (lmpc-thetaref)", steps=steps)
     print("[table 3] sine, horizon cases", file=sys.stderr)
 
     summary = "# nmpc_khepera demo\n\nErrors in mm, solve times in µs (this machine).\n\n" + markdown_table(rows)

@@ -181,6 +181,13 @@ class UnicycleModel:
         out = ca.vertcat(v - half_axle * omega, v + half_axle * omega)
         return ca.Function("unicycle_to_wheels", [u], [out], ["u"], ["wheels"])
 
+    @cached_property
+    def wheel_matrix(self) -> np.ndarray:
+        """The constant 2 × 2 matrix W with (V_l, V_r) = W (v, ω): the Jacobian of :attr:`unicycle_to_wheels`."""
+        u = ca.SX.sym("u", NU)
+        jac = ca.Function("wheel_jacobian", [u], [ca.jacobian(self.unicycle_to_wheels(u), u)])
+        return np.asarray(jac(np.zeros(NU)))
+
     def wheel_speeds(self, v, omega) -> np.ndarray:
         """Wheel speeds (V_l, V_r) in m/s for arrays of v and ω; shape (N, 2)."""
         u = np.vstack([np.atleast_1d(v), np.atleast_1d(omega)]).astype(float)

@@ -7,7 +7,6 @@ from scipy.optimize import least_squares
 from nmpc_khepera import thesis
 from nmpc_khepera.controllers import make_controller
 from nmpc_khepera.controllers.linear_mpc import (
-    ThetaRefLinearMpc,
     difference_matrix,
     hold_matrix,
     mpc_gain,
@@ -93,7 +92,7 @@ def test_increment_weight_solution_is_the_minimiser():
 def test_one_step_horizon_equals_hand_formula():
     # Np = 1, Nc = 0: u = (BᵀQB + Λ)⁻¹ BᵀQ (r − x) with B = B(θ_ref(k)), eq. 8c.
     problem = apply_overrides(load_problem("sine"), ["horizon.Np=1", "horizon.Nc=0"])
-    controller = ThetaRefLinearMpc()
+    controller = make_controller("lmpc-thetaref")
     controller.reset(problem)
     x = np.array([0.01, -0.02, 0.5])
     command = controller.step(0.0, x, problem.reference)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import enum
+import typing
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-from ..command import Command, SolveInfo, Status
+from ..command import Command
 from ..errors import ProblemError, UnknownNameError
 from ..problem import Problem
 from ..references import Reference
@@ -20,32 +22,66 @@ class NoParams:
     """A controller with no ``controller.<param>`` settings."""
 
 
+def _coerce_param(key: str, hint: Any, value: Any) -> Any:
+    """Convert a parsed ``--set controller.<param>`` value to the parameter's type."""
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        if isinstance(value, hint):
+            return value
+        try:
+            return hint(value)
+        except ValueError:
+            raise ProblemError(f"{key}: unknown value {value!r}; valid: {', '.join(m.value for m in hint)}") from None
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        text = str(value).strip().lower()
+        if text in ("1", "true", "yes", "on"):
+            return True
+        if text in ("0", "false", "no", "off"):
+            return False
+        raise ProblemError(f"{key}: expected true or false, got {value!r}")
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ProblemError(f"{key}: expected a number, got {value!r}")
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ProblemError(f"{key}: expected an integer, got {value!r}")
+    return value
+
+
 class Controller(abc.ABC):
     """Base class of the controllers.
 
-    Subclasses set :attr:`name`, :attr:`summary` and :attr:`Params`, a frozen
-    dataclass of the ``controller.<param>`` settings they accept.
+    Subclasses set :attr:`Params`, a frozen dataclass of the
+    ``controller.<param>`` settings they accept. The registry gives each
+    instance its CLI :attr:`name`.
     """
 
-    name: ClassVar[str]
-    summary: ClassVar[str]
+    name: str = "controller"
+    summary: ClassVar[str] = ""
     Params: ClassVar[type] = NoParams
 
-    def __init__(self, params: Mapping[str, Any] | None = None) -> None:
-        self.params = self.parse_params(params or {})
+    def __init__(self, params: Mapping[str, Any] | None = None, name: str | None = None) -> None:
+        if name is not None:
+            self.name = name
+        self.params = self.parse_params(params or {}, self.name)
 
     @classmethod
-    def parse_params(cls, params: Mapping[str, Any]):
-        """Check ``controller.<param>`` settings against :attr:`Params`."""
-        fields = {f.name: f for f in dataclasses.fields(cls.Params)}
-        unknown = sorted(set(params) - set(fields))
+    def parse_params(cls, params: Mapping[str, Any], name: str | None = None):
+        """Check and convert ``controller.<param>`` settings against :attr:`Params`."""
+        hints = typing.get_type_hints(cls.Params)
+        names = [f.name for f in dataclasses.fields(cls.Params)]
+        unknown = sorted(set(params) - set(names))
         if unknown:
-            valid = ", ".join(f"controller.{n}" for n in fields) or "(none)"
-            raise UnknownNameError(f"--set: unknown key 'controller.{unknown[0]}' for {cls.name}; valid: {valid}")
+            valid = ", ".join(f"controller.{n}" for n in names) or "(none)"
+            raise UnknownNameError(f"--set: unknown key 'controller.{unknown[0]}' for {name or cls.name}; valid: {valid}")
+        values = {key: _coerce_param(f"controller.{key}", hints[key], value) for key, value in params.items()}
         try:
-            return cls.Params(**params)
-        except (TypeError, ValueError) as exc:
-            raise ProblemError(f"controller: {exc}") from exc
+            return cls.Params(**values)
+        except ValueError as exc:
+            raise ProblemError(str(exc)) from exc
 
     @abc.abstractmethod
     def reset(self, problem: Problem) -> None:

@@ -1,35 +1,136 @@
-"""The thesis's linearised MPC in closed form (§3.4–3.5, App. A, B.1, B.4, C.1).
+"""The thesis's linearised MPC family in closed form (§3.4–3.5, §8, App. A–C).
 
 Prediction model x(k+1) = A(k) x(k) + B(k) u(k), with A and B the Jacobians
-of the CasADi Euler step evaluated at u = 0 (so A = I and B = B(θ), exactly
-the thesis's model, eq. 8) and θ taken from the reference (Niederberger's
-θ_ref approximation, eq. 23–25).
+of the CasADi Euler step evaluated at u = 0 (so A = I and B = B(θ): exactly
+the thesis's model, eq. 8). The heading inside B(θ) comes from
+
+* the reference, θ_ref(k+j) (Niederberger's approximation, eq. 23–25,
+  ``heading=reference``), or
+* the measurement, θ(k) for every future step (§8, ``heading=measured``).
 
 Stacking the horizon gives x̂ = Z x(k) + F û, where û = (u(k) … u(k+Nc))
-holds Nc + 1 inputs and the last is held until Np (App. B.1/B.4). The cost
+holds Nc + 1 inputs and the last is held until Np (App. B.1/B.4).
 
-    J = (r − x̂)ᵀ Q (r − x̂) + ûᵀ Λ û + (D û − c)ᵀ R (D û − c)
+Two input forms:
 
-is the thesis's J1 plus an optional App. A.4 term on the input increments
-(D û − c = (u(k) − u(k−1), u(k+1) − u(k), …)); with R = 0 its minimiser is
-û = K (r − Z x(k)), K = (FᵀQF + Λ)⁻¹ FᵀQ (eq. 19), and u(k) is its first
-m rows (eq. 20).
+``form=absolute`` (J1, App. C.1)
+    J = (r − x̂)ᵀ Q (r − x̂) + ûᵀ Λ û + (D û − c)ᵀ R (D û − c), whose
+    minimiser with R = 0 is û = K (r − Z x(k)), K = (FᵀQF + Λ)⁻¹ FᵀQ
+    (eq. 19); the R term is App. A.4's penalty on the increments
+    (D û − c = (u(k) − u(k−1), u(k+1) − u(k), …)).
+``form=increment`` (App. B.2, B.5, C.2)
+    x̂ = Z x(k) + M u(k−1) + F_Δ Δû, J = (r − x̂)ᵀ Q (r − x̂) + Δûᵀ Λ Δû and
+    u(k) = u(k−1) + kᵀ (r − x̂⁰), x̂⁰ = Z x(k) + M u(k−1) (eq. 104).
+
+Corrections of the free response x̂⁰ (``correction=``):
+
+``model_error`` (App. B.3, C.3)
+    adds ê = (e(k), …, e(k)), e(k) = x(k) − x̂(k | k−1), to every prediction.
+``disturbance`` (offset-free, beyond the thesis)
+    estimates a constant input disturbance d (added to (v, ω) by the plant)
+    from the one-step prediction error, d̂ ← d̂ + γ B⁺ (x(k) − x̂(k | k−1)),
+    and predicts with it held over the horizon: x̂⁰ += F̲ (d̂, …, d̂).
+
+Steady state under a plant–model mismatch (a constant bias b on ω, measured
+by ``tests/test_linear_mpc.py`` and ``experiments/mpc_mismatch.py``):
+
+* ``absolute`` is a proportional law, u = kᵀ(r − x̂⁰): holding θ needs
+  ω = −b, so a heading error of about b / k_θ remains.
+* ``increment`` does not remove it either. Its integrator stops when
+  kᵀ(r − x̂⁰) = 0, i.e. when the *model's* prediction from u(k−1) matches r.
+  With ω(k−1) = −b the bias-free model predicts a heading that keeps turning
+  at −b, so the balance is struck at a heading error of the order of b times
+  the horizon's mean look-ahead time: the thesis's zero steady-state error
+  (App. C.2) holds only for a perfect model.
+* ``model_error`` adds the one-step error e(k) ≈ (0, 0, h b) as a constant
+  over the horizon, whereas the true error grows as j h b with the step j:
+  the offset shrinks but stays.
+* ``disturbance`` puts the bias into the model, so the prediction with
+  u(k−1) = (v, −b̂) is exact in steady state and the Δu integrator drives the
+  heading error to zero.
 
 The closed form is unconstrained: ``limits.wheel_speed`` is not enforced here
-(the constrained QP form enforces it).
+(``lmpc-qp`` enforces it).
 """
 
 from __future__ import annotations
 
+import enum
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 
-from ..model import NU, NX, Discretisation, UnicycleModel
+from ..command import Command, SolveInfo, Status
+from ..model import NU, NX, Discretisation, UnicycleModel, wrap_angle
 from ..problem import Problem
 from ..references import Reference
-from .base import Command, Controller, SolveInfo, Status
+from ..trajectory_generator import OnlineLinearTrajectory
+from .base import Controller
+
+
+class HeadingSource(enum.Enum):
+    """Which heading B(θ) is evaluated at over the horizon."""
+
+    REFERENCE = "reference"  # θ_ref(k+j), thesis §3.5
+    MEASURED = "measured"  # θ(k) for every step, thesis §8
+
+
+class InputForm(enum.Enum):
+    """Decision variables: the inputs themselves (J1) or their increments (Δu form)."""
+
+    ABSOLUTE = "absolute"
+    INCREMENT = "increment"
+
+
+class Correction(enum.Enum):
+    """How the free response is corrected from the last one-step prediction error."""
+
+    NONE = "none"
+    MODEL_ERROR = "model_error"  # App. B.3
+    DISTURBANCE = "disturbance"  # offset-free input-disturbance estimate
+
+
+@dataclass(frozen=True)
+class LinearMpcParams:
+    """``controller.<param>`` settings of the linear MPC family.
+
+    Parameters
+    ----------
+    heading : HeadingSource
+        θ inside B(θ): ``reference`` or ``measured``.
+    form : InputForm
+        ``absolute`` (J1) or ``increment`` (Δu form).
+    correction : Correction
+        ``none``, ``model_error`` (App. B.3) or ``disturbance`` (offset-free).
+    disturbance_gain : float
+        γ in (0, 1] of the disturbance estimate; 1 is dead-beat.
+    generator : bool
+        Replace the problem's reference by the §8 on-line linear trajectory
+        towards the reference's current position.
+    speed, heading_tolerance, turn_step, stop_radius : float
+        Settings of the on-line generator (m/s, rad, rad, m).
+    """
+
+    heading: HeadingSource = HeadingSource.REFERENCE
+    form: InputForm = InputForm.ABSOLUTE
+    correction: Correction = Correction.NONE
+    disturbance_gain: float = 0.5
+    generator: bool = False
+    speed: float = 0.05
+    heading_tolerance: float = 0.15
+    turn_step: float = 0.01
+    stop_radius: float = 0.005
+
+    def __post_init__(self) -> None:
+        if not 0 < self.disturbance_gain <= 1:
+            raise ValueError(f"controller.disturbance_gain: must be in (0, 1], got {self.disturbance_gain}")
+
+    @property
+    def trajectory_generator(self) -> OnlineLinearTrajectory:
+        """The §8 generator with these settings."""
+        return OnlineLinearTrajectory(self.speed, self.heading_tolerance, self.turn_step, self.stop_radius)
 
 
 def hold_matrix(Np: int, Nc: int, m: int = NU) -> np.ndarray:
@@ -77,6 +178,18 @@ def prediction_matrices(A_seq: np.ndarray, B_seq: np.ndarray) -> tuple[np.ndarra
     return Z, F_full
 
 
+def increment_matrices(F_full: np.ndarray, Nc: int, m: int = NU) -> tuple[np.ndarray, np.ndarray]:
+    """M and F_Δ of x̂ = Z x(k) + M u(k−1) + F_Δ Δû (App. B.2/B.5).
+
+    u(k+j) = u(k−1) + Δu(k) + … + Δu(k+min(j, Nc)), so M = F̲ (I; …; I) and
+    F_Δ = F̲ T S with S the block lower-triangular matrix of ones.
+    """
+    Np = F_full.shape[1] // m
+    M = F_full @ np.tile(np.eye(m), (Np, 1))
+    S = np.kron(np.tril(np.ones((Nc + 1, Nc + 1))), np.eye(m))
+    return M, F_full @ hold_matrix(Np, Nc, m) @ S
+
+
 def difference_matrix(Nc: int, m: int = NU) -> np.ndarray:
     """D with D û = (u_0, u_1 − u_0, …, u_Nc − u_{Nc−1}); subtract c = (u(k−1), 0, …)."""
     size = m * (Nc + 1)
@@ -97,7 +210,7 @@ def solve_condensed(
     R: np.ndarray | None = None,
     u_prev: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Minimiser û of J for the prediction error ``error`` = r − Z x(k).
+    """Minimiser û of J for the prediction error ``error`` = r − x̂⁰.
 
     Parameters
     ----------
@@ -126,25 +239,43 @@ def solve_condensed(
     return scipy.linalg.solve(hessian, gradient, assume_a="pos")
 
 
-class ThetaRefLinearMpc(Controller):
-    """``lmpc-thetaref``: closed-form linear MPC with F built from θ_ref (thesis §3.5)."""
+@dataclass(frozen=True)
+class LinearPlan:
+    """One step's linear prediction problem.
 
-    name = "lmpc-thetaref"
-    summary = "thesis linear MPC, closed form, F from the reference heading (§3.5)"
+    The prediction is x̂ = x̂⁰ + F̲ u with F̲ built from ``A`` and ``B``;
+    ``free_response`` is x̂⁰, which includes the corrections.
+    """
+
+    targets: np.ndarray  # (Np, 3) r(k+1) … r(k+Np), headings continuous with the current one
+    free_response: np.ndarray  # (Np, 3) x̂⁰(k+1) … x̂⁰(k+Np)
+    A: np.ndarray  # (Np, 3, 3)
+    B: np.ndarray  # (Np, 3, 2)
+    stop: bool  # the trajectory generator reached its stop ball
+
+
+class LinearPredictive(Controller):
+    """Shared machinery of the linear MPC family: preview, B(θ) from CasADi, corrections."""
+
+    Params = LinearMpcParams
 
     def reset(self, problem: Problem) -> None:
         Np, Nc = problem.horizon.Np, problem.horizon.Nc
-        self._Np = Np
+        self.problem = problem
+        self._Np, self._Nc = Np, Nc
         self._h = problem.prediction_dt
         self._Q = np.resize(np.asarray(problem.weights.Q, dtype=float), NX * Np)
         self._Lambda = np.resize(np.asarray(problem.weights.Lambda, dtype=float), NU * (Nc + 1))
         self._R = np.resize(np.asarray(problem.weights.R, dtype=float), NU * (Nc + 1))
         self._T = hold_matrix(Np, Nc)
         self._jacobians = UnicycleModel(problem.model.axle_length).jacobians(Discretisation.EULER)
+        self._generator = self.params.trajectory_generator if self.params.generator else None
         self._u_prev = np.asarray(problem.u0, dtype=float)
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None  # x(k−1), B(θ(k−1))
+        self.disturbance = np.zeros(NU)
 
     def linear_model(self, headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A(k+j), B(k+j) of the Euler step at θ = ``headings[j]`` and u = 0; shapes (Np, 3, 3), (Np, 3, 2)."""
+        """A(k+j), B(k+j) of the Euler step at θ = ``headings[j]`` and u = 0; shapes (N, 3, 3), (N, 3, 2)."""
         count = len(headings)
         states = np.zeros((NX, count))
         states[2] = headings
@@ -153,18 +284,79 @@ class ThetaRefLinearMpc(Controller):
         B = np.asarray(B).reshape(NX, count, NU).transpose(1, 0, 2)
         return A, B
 
-    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
-        start = time.perf_counter()
-        x_hat = np.asarray(x_hat, dtype=float)
+    def _targets(self, t: float, x_hat: np.ndarray, reference: Reference) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Reference poses at k+1 … k+Np, headings for B(θ) at k … k+Np−1, and the stop flag."""
+        if self._generator is not None:
+            target = reference.pose(t)[0]
+            plan = self._generator.plan(x_hat, target, self._h, self._Np)
+            return plan.poses, np.full(self._Np, x_hat[2]), plan.stop
         preview = reference.pose(t + self._h * np.arange(self._Np + 1))
-        A, B = self.linear_model(preview[:-1, 2])
-        Z, F_full = prediction_matrices(A, B)
-        F = F_full @ self._T
         targets = preview[1:].copy()
         # Heading targets continue from the current heading without 2π jumps.
         targets[:, 2] = np.unwrap(np.concatenate([[x_hat[2]], targets[:, 2]]))[1:]
-        error = targets.ravel() - Z @ x_hat
-        u_hat = solve_condensed(F, error, self._Q, self._Lambda, self._R, self._u_prev)
-        v, omega = u_hat[:NU]
-        self._u_prev = u_hat[:NU].copy()
-        return Command(float(v), float(omega), SolveInfo(Status.OK, 1, time.perf_counter() - start))
+        if self.params.heading is HeadingSource.MEASURED:
+            return targets, np.full(self._Np, x_hat[2]), False
+        return targets, preview[:-1, 2], False
+
+    def _one_step_error(self, x_hat: np.ndarray) -> np.ndarray:
+        """e(k) = x(k) − x̂(k | k−1) of the Euler model with the estimated disturbance."""
+        if self._previous is None:
+            return np.zeros(NX)
+        x_prev, B_prev = self._previous
+        error = x_hat - (x_prev + B_prev @ (self._u_prev + self.disturbance))
+        error[2] = wrap_angle(error[2])
+        return error
+
+    def plan(self, t: float, x_hat: np.ndarray, reference: Reference) -> LinearPlan:
+        """Build this step's prediction problem and update the corrections."""
+        targets, headings, stop = self._targets(t, x_hat, reference)
+        A, B = self.linear_model(headings)
+        correction = self.params.correction
+        offset = np.zeros(NX)
+        if correction is not Correction.NONE:
+            error = self._one_step_error(x_hat)
+            if correction is Correction.MODEL_ERROR:
+                offset = error
+            elif self._previous is not None:
+                B_prev = self._previous[1]
+                step = np.linalg.lstsq(B_prev, error, rcond=None)[0]
+                self.disturbance = self.disturbance + self.params.disturbance_gain * step
+            _, B_now = self.linear_model(np.array([x_hat[2]]))
+            self._previous = (x_hat.copy(), B_now[0])
+        # Free response x̂⁰: the model from x(k) with zero input, plus the disturbance held over
+        # the horizon (offset-free form) and the constant model error (App. B.3).
+        free = np.empty((self._Np, NX))
+        state = x_hat
+        for j in range(self._Np):
+            state = A[j] @ state + B[j] @ self.disturbance
+            free[j] = state + offset
+        return LinearPlan(targets, free, A, B, stop)
+
+    def _remember(self, u: np.ndarray) -> None:
+        self._u_prev = np.asarray(u, dtype=float).copy()
+
+
+class LinearMpc(LinearPredictive):
+    """Closed-form linear MPC: ``lmpc-thetaref``, ``lmpc-thetameas``, ``lmpc-du``, ``lmpc-offset-free``."""
+
+    name = "lmpc"
+    summary = "thesis linear MPC, closed form"
+
+    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
+        start = time.perf_counter()
+        x_hat = np.asarray(x_hat, dtype=float)
+        plan = self.plan(t, x_hat, reference)
+        if plan.stop:
+            self._remember(np.zeros(NU))
+            return Command.stop(Status.STOPPED, time.perf_counter() - start)
+        error = (plan.targets - plan.free_response).ravel()
+        _, F_full = prediction_matrices(plan.A, plan.B)
+        if self.params.form is InputForm.ABSOLUTE:
+            u_hat = solve_condensed(F_full @ self._T, error, self._Q, self._Lambda, self._R, self._u_prev)
+            u = u_hat[:NU]
+        else:
+            M, F_increment = increment_matrices(F_full, self._Nc)
+            du_hat = solve_condensed(F_increment, error - M @ self._u_prev, self._Q, self._Lambda)
+            u = self._u_prev + du_hat[:NU]
+        self._remember(u)
+        return Command(float(u[0]), float(u[1]), SolveInfo(Status.OK, 1, time.perf_counter() - start))

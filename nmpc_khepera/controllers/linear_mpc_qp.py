@@ -1,0 +1,202 @@
+"""``lmpc-qp``: the linear MPC as a sparse, constrained QP solved by OSQP.
+
+Same prediction model as the closed form (B(θ) from the CasADi Jacobians,
+θ from the reference or the measurement, the same corrections), but the
+states stay decision variables (the sparse, non-condensed form):
+
+    minimise   Σ_j (x_j − r_j)ᵀ Q_j (x_j − r_j) + ûᵀ Λ û + (D û − c)ᵀ R (D û − c)
+    subject to x_1 − B_0 u_0 = x̂⁰_1,  x_{j+1} − A_j x_j − B_j u_σ(j) = x̂⁰_{j+1} − A_j x̂⁰_j (j ≥ 1)
+               |V_l|, |V_r| ≤ limits.wheel_speed  for every input of û    (eq. 9, linear in (v, ω))
+               |u_i − u_{i−1}| ≤ du_max                                    (optional, u_{−1} = u(k−1))
+
+with σ(j) = min(j, Nc). The sparsity pattern is fixed and built once in
+``reset``; each step writes new values of A_j, B_j into ``Ax`` and new
+``q``, ``l``, ``u`` with ``OSQP.update`` and warm-starts from the last
+solution. Because B(θ) changes every step, every update of ``Ax``
+refactorises the KKT matrix (see ``benchmarks/RESULTS.md`` for its cost).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from ..command import Command, SolveInfo, Status
+from ..errors import ProblemError
+from ..model import NU, NX, UnicycleModel
+from ..problem import Problem
+from ..references import Reference
+from .linear_mpc import InputForm, LinearMpcParams, LinearPredictive, difference_matrix
+
+log = logging.getLogger(__name__)
+
+_OSQP_DEFAULTS = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000, "polishing": True}
+_USABLE = {"solved": Status.OK, "solved inaccurate": Status.OK, "maximum iterations reached": Status.MAX_ITER}
+
+
+@dataclass(frozen=True)
+class QpParams(LinearMpcParams):
+    """Settings of ``lmpc-qp``: the linear family's, plus Δu bounds (m/s and rad/s per sample)."""
+
+    du_max_v: float = math.inf
+    du_max_omega: float = math.inf
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.form is not InputForm.ABSOLUTE:
+            raise ValueError("controller.form: lmpc-qp decides the inputs themselves; valid: absolute")
+        for name in ("du_max_v", "du_max_omega"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"controller.{name}: must be > 0 (inf for no bound), got {getattr(self, name)}")
+
+
+class _Layout:
+    """Index bookkeeping of the sparse QP: variable and constraint offsets, value positions."""
+
+    def __init__(self, Np: int, Nc: int, a_pattern: list[tuple[int, int]], b_pattern: list[tuple[int, int]],
+                 with_du: bool) -> None:
+        self.Np, self.Nc = Np, Nc
+        self.n_states = NX * Np
+        self.n_vars = self.n_states + NU * (Nc + 1)
+        self.n_dyn = NX * Np
+        self.n_wheel = NU * (Nc + 1)
+        self.n_du = NU * (Nc + 1) if with_du else 0
+        rows, cols, values = [], [], []
+        self.a_slots, self.b_slots = [], []  # positions in the COO value list, per horizon step
+        for j in range(Np):
+            for r in range(NX):  # +I on x_{j+1}
+                rows.append(NX * j + r), cols.append(NX * j + r), values.append(1.0)
+            if j > 0:  # −A_j on x_j (structural pattern of the CasADi Jacobian)
+                slots = []
+                for r, c in a_pattern:
+                    slots.append(len(values))
+                    rows.append(NX * j + r), cols.append(NX * (j - 1) + c), values.append(0.0)
+                self.a_slots.append(slots)
+            slots = []
+            u_col = self.n_states + NU * min(j, Nc)
+            for r, c in b_pattern:  # −B_j on u_σ(j)
+                slots.append(len(values))
+                rows.append(NX * j + r), cols.append(u_col + c), values.append(0.0)
+            self.b_slots.append(slots)
+        self._rows, self._cols, self._values = rows, cols, values
+        self.a_pattern, self.b_pattern = a_pattern, b_pattern
+
+    def constant_block(self, row0: int, matrix: np.ndarray, count: int) -> None:
+        """Append ``matrix`` acting on each input of û, rows from ``row0`` on."""
+        for i in range(count):
+            for r in range(matrix.shape[0]):
+                for c in range(matrix.shape[1]):
+                    if matrix[r, c] != 0:
+                        self._rows.append(row0 + matrix.shape[0] * i + r)
+                        self._cols.append(self.n_states + NU * i + c)
+                        self._values.append(float(matrix[r, c]))
+
+    def difference_block(self, row0: int) -> None:
+        """Rows u_i − u_{i−1} (u_0 alone: u_{−1} is data)."""
+        for i in range(self.Nc + 1):
+            for c in range(NU):
+                self._rows.append(row0 + NU * i + c), self._cols.append(self.n_states + NU * i + c)
+                self._values.append(1.0)
+                if i > 0:
+                    self._rows.append(row0 + NU * i + c), self._cols.append(self.n_states + NU * (i - 1) + c)
+                    self._values.append(-1.0)
+
+    def matrix(self) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
+        """The CSC matrix, the COO values, and the permutation COO → CSC data order."""
+        n_rows = self.n_dyn + self.n_wheel + self.n_du
+        tags = np.arange(1, len(self._values) + 1, dtype=float)
+        pattern = sp.csc_matrix((tags, (self._rows, self._cols)), shape=(n_rows, self.n_vars))
+        order = pattern.data.astype(int) - 1  # CSC position p holds COO entry order[p]
+        values = np.asarray(self._values)
+        csc = sp.csc_matrix((values[order], pattern.indices, pattern.indptr), shape=pattern.shape)
+        return csc, values, order
+
+
+class QpLinearMpc(LinearPredictive):
+    """Constrained linear MPC (sparse QP, OSQP); see the module docstring."""
+
+    name = "lmpc-qp"
+    summary = "linear MPC as a sparse OSQP QP with wheel-speed and Δu bounds"
+    Params = QpParams
+
+    def reset(self, problem: Problem) -> None:
+        super().reset(problem)
+        Np, Nc = self._Np, self._Nc
+        a_sparsity = self._jacobians.sparsity_out(0)
+        b_sparsity = self._jacobians.sparsity_out(1)
+        a_pattern = list(zip(*a_sparsity.get_triplet()))
+        b_pattern = list(zip(*b_sparsity.get_triplet()))
+        with_du = math.isfinite(self.params.du_max_v) or math.isfinite(self.params.du_max_omega)
+        layout = _Layout(Np, Nc, a_pattern, b_pattern, with_du)
+        # |V_l|, |V_r| ≤ limit: rows of the Jacobian of the CasADi wheel map, constant in (v, ω).
+        wheel_matrix = UnicycleModel(problem.model.axle_length).wheel_matrix
+        layout.constant_block(layout.n_dyn, wheel_matrix, Nc + 1)
+        if with_du:
+            layout.difference_block(layout.n_dyn + layout.n_wheel)
+        A_matrix, self._coo_values, self._order = layout.matrix()
+        self._layout = layout
+
+        hessian_u = np.diag(self._Lambda) + difference_matrix(Nc).T @ np.diag(self._R) @ difference_matrix(Nc)
+        P = sp.block_diag([sp.diags(self._Q), sp.csc_matrix(hessian_u)], format="csc")
+        self._P_upper = sp.triu(P, format="csc")
+        limit = problem.limits.wheel_speed
+        self._lower = np.concatenate([np.zeros(layout.n_dyn), np.full(layout.n_wheel, -limit),
+                                      np.full(layout.n_du, -np.inf)])
+        self._upper = np.concatenate([np.zeros(layout.n_dyn), np.full(layout.n_wheel, limit),
+                                      np.full(layout.n_du, np.inf)])
+        self._du_bound = np.tile([self.params.du_max_v, self.params.du_max_omega], Nc + 1)
+        settings = {**_OSQP_DEFAULTS, **problem.solver}
+        self._solver = osqp.OSQP()
+        try:
+            self._solver.setup(self._P_upper, np.zeros(layout.n_vars), A_matrix, self._lower, self._upper,
+                               **settings)
+        except (ValueError, TypeError) as exc:
+            raise ProblemError(f"solver: OSQP rejected the settings {problem.solver}: {exc}") from exc
+
+    def _constraint_values(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        values = self._coo_values.copy()
+        layout = self._layout
+        for j in range(layout.Np):
+            if j > 0:
+                values[layout.a_slots[j - 1]] = [-A[j][r, c] for r, c in layout.a_pattern]
+            values[layout.b_slots[j]] = [-B[j][r, c] for r, c in layout.b_pattern]
+        return values[self._order]
+
+    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
+        start = time.perf_counter()
+        x_hat = np.asarray(x_hat, dtype=float)
+        plan = self.plan(t, x_hat, reference)
+        if plan.stop:
+            self._remember(np.zeros(NU))
+            return Command.stop(Status.STOPPED, time.perf_counter() - start)
+        layout = self._layout
+        free = plan.free_response
+        # Right-hand side of the dynamics: x̂⁰_{j+1} − A_j x̂⁰_j for j ≥ 1; x_0 = x(k) is data, not a
+        # variable, so the first block is x̂⁰_1 itself.
+        previous = np.vstack([np.zeros(NX), free[:-1]])
+        rhs = (free - np.einsum("jrc,jc->jr", plan.A, previous)).ravel()
+        lower, upper = self._lower.copy(), self._upper.copy()
+        lower[: layout.n_dyn] = upper[: layout.n_dyn] = rhs
+        if layout.n_du:
+            du = slice(layout.n_dyn + layout.n_wheel, None)
+            offset = np.concatenate([self._u_prev, np.zeros(NU * layout.Nc)])
+            lower[du], upper[du] = offset - self._du_bound, offset + self._du_bound
+        c = np.concatenate([self._u_prev, np.zeros(NU * layout.Nc)])
+        q = np.concatenate([-self._Q * plan.targets.ravel(), -(difference_matrix(layout.Nc).T * self._R) @ c])
+        self._solver.update(q=q, l=lower, u=upper, Ax=self._constraint_values(plan.A, plan.B))
+        result = self._solver.solve(raise_error=False)
+        status = _USABLE.get(result.info.status)
+        elapsed = time.perf_counter() - start
+        u = result.x[layout.n_states : layout.n_states + NU] if result.x is not None else np.full(NU, np.nan)
+        if status is None or not np.all(np.isfinite(u)):
+            log.warning("t=%.3f s: OSQP returned %r; stopping the robot", t, result.info.status)
+            self._remember(np.zeros(NU))
+            return Command.stop(Status.FALLBACK, elapsed)
+        self._remember(u)
+        return Command(float(u[0]), float(u[1]), SolveInfo(status, int(result.info.iter), elapsed))

@@ -84,6 +84,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem_options(compare)
     compare.add_argument("--controllers", required=True, metavar="A,B,...", help=f"from: {', '.join(CONTROLLERS)}")
 
+    sweep = commands.add_parser("sweep", help="run an experiment's grid of runs in parallel processes")
+    sweep.add_argument("experiment", metavar="EXPERIMENT", help="experiment name (experiments/NAME.py) or path")
+    sweep.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    sweep.add_argument("--out", metavar="DIR", type=Path, help="output directory (default out/sweep-EXPERIMENT)")
+    sweep.add_argument("--experiments", dest="experiment_dirs", metavar="DIR", type=Path, action="append",
+                       default=[], help="extra folder of experiment files (repeatable)")
+    sweep.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[])
+
     demo = commands.add_parser("demo", help="the main job: every controller on the thesis scenarios")
     demo.add_argument("--out", metavar="DIR", type=Path, default=Path("out"), help="output directory (default out)")
     return parser
@@ -165,6 +173,16 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import EXPERIMENTS, sweep
+
+    experiment = EXPERIMENTS.load(args.experiment, args.experiment_dirs)
+    out = args.out or Path("out") / f"sweep-{experiment.name}"
+    sweep(experiment, out, args.workers, args.problem_dirs)
+    print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -172,7 +190,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-_COMMANDS = {"problems": _cmd_problems, "simulate": _cmd_simulate, "compare": _cmd_compare, "demo": _cmd_demo}
+_COMMANDS = {
+    "problems": _cmd_problems,
+    "simulate": _cmd_simulate,
+    "compare": _cmd_compare,
+    "sweep": _cmd_sweep,
+    "demo": _cmd_demo,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import importlib.resources
-import importlib.util
 import math
 import types
 import typing
@@ -20,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from .catalog import Catalog
 from .errors import ProblemError, UnknownNameError
 from .model import AXLE_LENGTH_M, MAX_WHEEL_SPEED_M_S
 from .references import Reference
@@ -123,6 +122,20 @@ class ModelSettings:
 
 
 @dataclass(frozen=True)
+class Mismatch:
+    """Plant–model mismatch: the plant applies (v_gain·v, ω + omega_bias) for a command (v, ω)."""
+
+    omega_bias: float = 0.0
+    v_gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.omega_bias):
+            raise ProblemError(f"mismatch.omega_bias: must be a finite number of rad/s, got {self.omega_bias}")
+        if not (math.isfinite(self.v_gain) and self.v_gain > 0):
+            raise ProblemError(f"mismatch.v_gain: must be > 0, got {self.v_gain}")
+
+
+@dataclass(frozen=True)
 class Problem:
     """One closed-loop scenario.
 
@@ -145,6 +158,8 @@ class Problem:
         Input (v, ω) applied before t = 0 (thesis Table 1: zero).
     plant : PlantKind
         The plant the loop drives.
+    mismatch : Mismatch
+        How the plant deviates from the controllers' model.
     controller : dict
         Controller parameters (``controller.<param>``), checked by the controller.
     solver : dict
@@ -163,6 +178,7 @@ class Problem:
     model: ModelSettings = field(default_factory=ModelSettings)
     u0: Vector = (0.0, 0.0)
     plant: PlantKind = PlantKind.IDEAL
+    mismatch: Mismatch = field(default_factory=Mismatch)
     controller: dict[str, Any] = field(default_factory=dict)
     solver: dict[str, Any] = field(default_factory=dict)
 
@@ -200,7 +216,7 @@ class Problem:
 # --------------------------------------------------------------------------
 
 _OPEN_SECTIONS = ("controller", "solver")  # free-form keys, checked by their consumer
-_FIXED_SECTIONS = ("horizon", "weights", "limits", "model", "reference")
+_FIXED_SECTIONS = ("horizon", "weights", "limits", "model", "reference", "mismatch")
 
 
 def parse_value(text: str) -> float | int | Vector | str:
@@ -365,54 +381,20 @@ def describe(problem: Problem) -> list[tuple[str, str]]:
 # Finding and loading problems by name
 # --------------------------------------------------------------------------
 
+#: The repository's ``problems/`` folder, shipped as ``nmpc_khepera.builtin_problems``.
+PROBLEMS = Catalog("nmpc_khepera.builtin_problems", "PROBLEM", Problem, "problem", "--problems")
+
 
 def builtin_problem_dir() -> Path:
-    """The repository's ``problems/`` folder, shipped as ``nmpc_khepera.builtin_problems``."""
-    return Path(str(importlib.resources.files("nmpc_khepera.builtin_problems")))
-
-
-def _problem_files(extra_dirs: Iterable[Path]) -> dict[str, Path]:
-    files: dict[str, Path] = {}
-    # A user's folder shadows the built-in problems of the same name.
-    for directory in [builtin_problem_dir(), *map(Path, extra_dirs)]:
-        if not directory.is_dir():
-            raise ProblemError(f"--problems: {directory} is not a directory")
-        for path in sorted(directory.glob("*.py")):
-            if not path.stem.startswith("_"):
-                files[path.stem] = path
-    return files
-
-
-def _load_file(path: Path) -> Problem:
-    spec = importlib.util.spec_from_file_location(f"nmpc_khepera_problem_{path.stem}", path)
-    if spec is None or spec.loader is None:
-        raise ProblemError(f"problem file {path}: cannot be imported")
-    module = importlib.util.module_from_spec(spec)
-    try:
-        spec.loader.exec_module(module)
-    except ProblemError as exc:
-        raise ProblemError(f"problem file {path}: {exc}") from exc
-    except Exception as exc:  # a broken user file: report it in one line
-        raise ProblemError(f"problem file {path}: {type(exc).__name__}: {exc}") from exc
-    problem = getattr(module, "PROBLEM", None)
-    if not isinstance(problem, Problem):
-        raise ProblemError(f"problem file {path}: must define PROBLEM = Problem(...)")
-    return dataclasses.replace(problem, name=path.stem)
+    """The folder of the built-in problems."""
+    return PROBLEMS.builtin_dir()
 
 
 def list_problems(extra_dirs: Iterable[Path] = ()) -> list[Problem]:
     """All problems found, sorted by name."""
-    return [_load_file(path) for _, path in sorted(_problem_files(extra_dirs).items())]
+    return PROBLEMS.load_all(extra_dirs)
 
 
 def load_problem(name: str, extra_dirs: Iterable[Path] = ()) -> Problem:
     """Load a problem by name (file stem) or by the path of a ``.py`` file."""
-    if name.endswith(".py"):
-        path = Path(name)
-        if not path.is_file():
-            raise UnknownNameError(f"problem: no such file {name!r}")
-        return _load_file(path)
-    files = _problem_files(extra_dirs)
-    if name not in files:
-        raise UnknownNameError(f"problem: unknown name {name!r}; valid: {', '.join(sorted(files))}")
-    return _load_file(files[name])
+    return PROBLEMS.load(name, extra_dirs)

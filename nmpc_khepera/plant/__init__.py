@@ -8,7 +8,7 @@ from .ideal import IdealPlant
 
 def make_plant(problem: Problem, seed: int | None = None) -> IdealPlant:
     """The plant named by ``problem.plant``; ``seed`` feeds plants that draw random numbers."""
-    factories = {PlantKind.IDEAL: lambda: IdealPlant(problem.model.axle_length)}
+    factories = {PlantKind.IDEAL: lambda: IdealPlant(problem.model.axle_length, problem.mismatch)}
     return factories[problem.plant]()
 
 

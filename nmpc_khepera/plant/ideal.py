@@ -11,6 +11,7 @@ import numpy as np
 
 from ..command import Command
 from ..model import AXLE_LENGTH_M, Discretisation, UnicycleModel
+from ..problem import Mismatch
 
 
 class IdealPlant:
@@ -20,10 +21,13 @@ class IdealPlant:
     ----------
     axle_length : float
         Only used to report wheel speeds, m.
+    mismatch : Mismatch, optional
+        Applied to every command: (v_gain·v, ω + omega_bias).
     """
 
-    def __init__(self, axle_length: float = AXLE_LENGTH_M) -> None:
+    def __init__(self, axle_length: float = AXLE_LENGTH_M, mismatch: Mismatch | None = None) -> None:
         self.model = UnicycleModel(axle_length)
+        self.mismatch = mismatch or Mismatch()
         self._step = self.model.step(Discretisation.ARCS)
         self.state = np.zeros(3)
 
@@ -34,5 +38,6 @@ class IdealPlant:
 
     def apply(self, command: Command, dt: float) -> np.ndarray:
         """Hold ``command`` for ``dt`` seconds and return the new pose."""
-        self.state = np.asarray(self._step(self.state, [command.v, command.omega], dt)).ravel()
+        applied = [self.mismatch.v_gain * command.v, command.omega + self.mismatch.omega_bias]
+        self.state = np.asarray(self._step(self.state, applied, dt)).ravel()
         return self.state.copy()

@@ -1,0 +1,1 @@
+"""Built-in experiments: one file per experiment, each defining ``EXPERIMENT = Experiment(...)``."""

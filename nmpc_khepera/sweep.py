@@ -1,0 +1,219 @@
+"""Grids of closed-loop runs in parallel processes: ``nmpc-khepera sweep EXPERIMENT``.
+
+An experiment is a Python file in the repository's ``experiments/`` folder
+(or a path) defining ``EXPERIMENT = Experiment(...)``: a list of runs, each a
+(problem, controller, ``--set`` overrides) triple with a label and a group.
+The sweep validates every run first, runs them (in worker processes when
+``workers > 1``), and writes
+
+* ``results.csv``: one row of metrics per run, in the experiment's order;
+* ``<group>/path.png``, ``errors.png``, ``inputs.png``: the group's runs overlaid;
+* ``summary.md``: a table of RMS and final errors per group (also printed).
+
+Results do not depend on the number of workers: every run is deterministic
+and rows are written in the experiment's order.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import csv
+import json
+import multiprocessing
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from .catalog import Catalog
+from .controllers import make_controller
+from .errors import ProblemError
+from .loop import run
+from .output import atomic_directory, markdown_table, run_metrics
+from .plotting import plot_all
+from .problem import Problem, apply_overrides, load_problem
+from .trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of an experiment.
+
+    Parameters
+    ----------
+    label : str
+        Legend entry and table row.
+    problem : str
+        Problem name (or path).
+    controller : str
+        Registered controller name.
+    overrides : tuple of str
+        ``KEY=VALUE`` assignments, as for ``--set``.
+    group : str
+        Runs of one group are overlaid in one set of figures.
+    """
+
+    label: str
+    problem: str
+    controller: str
+    overrides: tuple[str, ...] = ()
+    group: str = "all"
+
+    def build(self, extra_dirs: Iterable[Path] = ()) -> Problem:
+        """The problem with the overrides applied (validated)."""
+        return apply_overrides(load_problem(self.problem, extra_dirs), self.overrides)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A named grid of runs; ``log_time_groups`` get a logarithmic time axis in their figures."""
+
+    name: str
+    description: str
+    runs: tuple[RunSpec, ...]
+    log_time_groups: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def groups(self) -> list[str]:
+        """Group names in order of first appearance."""
+        return list(dict.fromkeys(spec.group for spec in self.runs))
+
+
+#: The repository's ``experiments/`` folder, shipped as ``nmpc_khepera.builtin_experiments``.
+EXPERIMENTS = Catalog("nmpc_khepera.builtin_experiments", "EXPERIMENT", Experiment, "experiment", "--experiments")
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What one run produced."""
+
+    spec: RunSpec
+    metrics: dict
+    trajectory: Trajectory
+
+
+def _execute(spec: RunSpec, extra_dirs: tuple[Path, ...]) -> tuple[dict, Trajectory]:
+    problem = spec.build(extra_dirs)
+    trajectory, _ = run(problem, spec.controller)
+    return run_metrics(problem, spec.controller, trajectory), trajectory
+
+
+class ProgressBar:
+    """A one-line text progress bar on a stream (stderr by default)."""
+
+    def __init__(self, total: int, title: str, stream=None, width: int = 30) -> None:
+        self.total, self.title, self.width = total, title, width
+        self.stream = stream if stream is not None else sys.stderr
+        self.started = time.perf_counter()
+        # On a terminal the bar redraws in place; in a log it prints a line per tenth of the work.
+        self.interactive = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._last_tenth = -1
+
+    def update(self, done: int) -> None:
+        """Redraw with ``done`` of ``total`` finished."""
+        filled = int(self.width * done / max(self.total, 1))
+        elapsed = time.perf_counter() - self.started
+        line = f"{self.title} [{'#' * filled}{'.' * (self.width - filled)}] {done}/{self.total}  {elapsed:.1f} s"
+        if self.interactive:
+            self.stream.write("\r" + line + ("\n" if done >= self.total else ""))
+        else:
+            tenth = 10 * done // max(self.total, 1)
+            if tenth == self._last_tenth:
+                return
+            self._last_tenth = tenth
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def validate(experiment: Experiment, extra_dirs: Iterable[Path] = ()) -> None:
+    """Check every run's problem, overrides and controller before anything runs."""
+    if not experiment.runs:
+        raise ProblemError(f"experiment {experiment.name}: has no runs")
+    labels = [(spec.group, spec.label) for spec in experiment.runs]
+    if len(set(labels)) != len(labels):
+        raise ProblemError(f"experiment {experiment.name}: run labels must be unique within a group")
+    for spec in experiment.runs:
+        problem = spec.build(extra_dirs)
+        make_controller(spec.controller, problem.controller)
+
+
+def run_experiment(
+    experiment: Experiment, workers: int = 1, extra_dirs: Sequence[Path] = (), progress: bool = True
+) -> list[RunResult]:
+    """Run every run of ``experiment``; results in the experiment's order.
+
+    Parameters
+    ----------
+    workers : int
+        Worker processes; 1 runs in this process.
+    """
+    if workers < 1:
+        raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
+    validate(experiment, extra_dirs)
+    specs = experiment.runs
+    bar = ProgressBar(len(specs), f"sweep {experiment.name}") if progress else None
+    dirs = tuple(Path(d) for d in extra_dirs)
+    outcomes: list[tuple[dict, Trajectory] | None] = [None] * len(specs)
+    if workers == 1:
+        for index, spec in enumerate(specs):
+            outcomes[index] = _execute(spec, dirs)
+            if bar:
+                bar.update(index + 1)
+    else:
+        # "spawn": fresh interpreters, the same behaviour on every platform.
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+            futures = {pool.submit(_execute, spec, dirs): index for index, spec in enumerate(specs)}
+            for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
+                outcomes[futures[future]] = future.result()
+                if bar:
+                    bar.update(done)
+    return [RunResult(spec, *outcome) for spec, outcome in zip(specs, outcomes)]
+
+
+def write_results(experiment: Experiment, results: Sequence[RunResult], directory: Path) -> str:
+    """Write ``results.csv``, the group figures and ``summary.md``; return the summary."""
+    directory = Path(directory)
+    metric_keys = list(results[0].metrics)
+    with open(directory / "results.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["group", "label", "problem", "controller", "overrides", *metric_keys])
+        for result in results:
+            spec = result.spec
+            values = [json.dumps(v) if isinstance(v, dict) else v for v in (result.metrics[k] for k in metric_keys)]
+            writer.writerow([spec.group, spec.label, spec.problem, spec.controller, ";".join(spec.overrides), *values])
+    sections = [f"# {experiment.name}: {experiment.description}\n", "Errors in mm, solve times in µs.\n"]
+    for group in experiment.groups:
+        members = [r for r in results if r.spec.group == group]
+        folder = directory / group
+        folder.mkdir()
+        plot_all([(r.spec.label, r.trajectory) for r in members], folder, f"{experiment.name}: {group}",
+                 log_time=group in experiment.log_time_groups)
+        sections.append(f"## {group}\n\n" + markdown_table([(r.spec.label, r.metrics) for r in members]))
+    summary = "\n".join(sections)
+    (directory / "summary.md").write_text(summary)
+    return summary
+
+
+def sweep(experiment: Experiment, out: Path, workers: int = 1, extra_dirs: Sequence[Path] = (),
+          progress: bool = True) -> list[RunResult]:
+    """Run ``experiment`` and write its results into ``out`` (whole, or not at all)."""
+    results = run_experiment(experiment, workers, extra_dirs, progress)
+    with atomic_directory(out) as scratch:
+        summary = write_results(experiment, results, scratch)
+    print(summary)
+    return results
+
+
+def main(experiment: Experiment, argv: Sequence[str] | None = None) -> int:
+    """``python experiments/NAME.py [--workers N] [--out DIR]``: an experiment file run as a script."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=f"{experiment.name}: {experiment.description}")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=Path("out") / f"sweep-{experiment.name}")
+    args = parser.parse_args(argv)
+    sweep(experiment, args.out, args.workers)
+    print(f"wrote {args.out}/", file=sys.stderr)
+    return 0

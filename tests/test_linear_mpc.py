@@ -1,4 +1,5 @@
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from nmpc_khepera.controllers import make_controller
 from nmpc_khepera.controllers.linear_mpc import (
     difference_matrix,
     hold_matrix,
+    increment_matrices,
     mpc_gain,
     prediction_matrices,
     solve_condensed,
@@ -160,3 +162,103 @@ def test_unconverted_weights_fail_as_design_says():
     case_e_si, _ = run(apply_overrides(load_problem("sine"), ["weights.Q=" + ",".join(
         f"{q:g}" for q in thesis.q_case("E", 6))]), "lmpc-thetaref")
     assert np.max(tracking_errors(case_e_si)["position"]) < 0.1
+
+
+# --------------------------------------------------------------------------
+# The rest of the family: Δu form, corrections, measured θ with the generator
+# --------------------------------------------------------------------------
+
+
+def test_increment_matrices_match_simulation():
+    Np, Nc = 7, 3
+    A, B = random_ltv(Np)
+    _, F_full = prediction_matrices(A, B)
+    M, F_increment = increment_matrices(F_full, Nc)
+    u_prev, du = RNG.standard_normal(2), RNG.standard_normal(2 * (Nc + 1))
+    x, predicted = np.zeros(3), []
+    u = u_prev.copy()
+    for j in range(Np):
+        if j <= Nc:
+            u = u + du[2 * j : 2 * j + 2]
+        x = A[j] @ x + B[j] @ u
+        predicted.append(x)
+    np.testing.assert_allclose(M @ u_prev + F_increment @ du, np.concatenate(predicted), atol=1e-12)
+
+
+def test_increment_form_equals_absolute_form_with_increment_weight():
+    # App. C.2's Δu law is J1 with Λ = 0 and Λ moved onto the increments (second formulation).
+    base = load_problem("sine")
+    du_problem = apply_overrides(base, ["weights.Lambda=2,3e-6"])
+    abs_problem = apply_overrides(base, ["weights.Lambda=0,0", "weights.R=2,3e-6"])
+    du, absolute = make_controller("lmpc-du"), make_controller("lmpc-thetaref")
+    du.reset(du_problem)
+    absolute.reset(abs_problem)
+    for k, x in enumerate([np.array(base.x0), np.array([0.02, 0.01, 0.6]), np.array([0.03, 0.02, 0.7])]):
+        a = du.step(0.01 * k, x, base.reference)
+        b = absolute.step(0.01 * k, x, base.reference)
+        np.testing.assert_allclose([a.v, a.omega], [b.v, b.omega], rtol=1e-7, atol=1e-10)
+
+
+def _steady_errors(problem, name, **params):
+    trajectory, _ = run(dataclasses.replace(problem, controller=params), name)
+    errors = tracking_errors(trajectory)
+    last = trajectory.t >= trajectory.t[-1] - 2.0
+    return float(np.mean(np.abs(errors["theta"][last]))), float(np.mean(errors["lateral"][last]))
+
+
+def test_mismatch_steady_errors_and_the_offset_free_variant():
+    problem = apply_overrides(load_problem("x_axis"), ["mismatch.omega_bias=0.2"])
+    thetaref = _steady_errors(problem, "lmpc-thetaref")
+    du = _steady_errors(problem, "lmpc-du")
+    b3 = _steady_errors(problem, "lmpc-du", correction="model_error")
+    offset_free = _steady_errors(problem, "lmpc-offset-free")
+    # A proportional law leaves about one sample of bias, h·b = 2e-3 rad.
+    assert thetaref[0] == pytest.approx(0.01 * 0.2, rel=0.05)
+    # The thesis's Δu "integrator" does not remove it (its model has no bias).
+    assert du[0] > 1e-4
+    # App. B.3 shrinks it by orders of magnitude; the disturbance estimate removes it.
+    assert b3[0] < du[0] / 100
+    assert offset_free[0] < 1e-4 < thetaref[0]
+    # The lateral offset is structural (B(θ_ref) cannot move y) for every variant.
+    for result in (thetaref, du, b3, offset_free):
+        assert abs(result[1]) > 5e-3
+
+
+def test_disturbance_estimate_converges_to_the_bias():
+    problem = apply_overrides(load_problem("x_axis"), ["mismatch.omega_bias=0.2", "steps=300"])
+    _, controller = run(problem, "lmpc-offset-free")
+    np.testing.assert_allclose(controller.disturbance, [0.0, 0.2], atol=1e-6)
+
+
+@pytest.mark.parametrize("case", list(thesis.INITIAL_STATES))
+def test_thetameas_reaches_the_5_mm_ball_from_each_thesis_pose(case):
+    problem = dataclasses.replace(load_problem("point_to_point"), x0=thesis.INITIAL_STATES[case])
+    trajectory, _ = run(problem, "lmpc-thetameas")
+    distance = np.hypot(trajectory.x - 0.45, trajectory.y - 0.45)
+    inside = np.flatnonzero(distance < 0.005)
+    assert inside.size, f"never reached the ball (closest {distance.min():.4f} m)"
+    first = inside[0]
+    # Once inside, the motors are stopped and the robot stays there.
+    assert np.all(trajectory.status[first:] == "stopped")
+    assert np.all(trajectory.v[first:] == 0) and np.all(trajectory.omega[first:] == 0)
+    assert distance[-1] < 0.005
+
+
+def test_thetameas_drives_backwards_to_a_target_behind():
+    problem = dataclasses.replace(load_problem("point_to_point"), x0=(0.7, 0.7, math.pi / 4))
+    trajectory, _ = run(problem, "lmpc-thetameas")
+    moving = trajectory.status == "ok"
+    assert np.all(trajectory.v[moving] <= 1e-12) and np.min(trajectory.v) < -0.01
+    assert np.hypot(trajectory.x[-1] - 0.45, trajectory.y[-1] - 0.45) < 0.005
+
+
+def test_thesis_6_1_heavier_q_converges_faster_on_the_sine():
+    errors = {}
+    for case in ("A", "C"):
+        q = ",".join(f"{v:.17g}" for v in thesis.q_case(case, 6))
+        trajectory, _ = run(apply_overrides(load_problem("sine"), ["weights.Q=" + q, "steps=20"]), "lmpc-thetaref")
+        e = tracking_errors(trajectory)
+        along = np.cos(trajectory.theta_ref) * e["x"] + np.sin(trajectory.theta_ref) * e["y"]
+        errors[case] = (e["position"][1], abs(along[1]))
+    assert errors["C"][0] < errors["A"][0]
+    assert errors["C"][1] < errors["A"][1] / 100

@@ -36,7 +36,11 @@ from .linear_mpc import InputForm, LinearMpcParams, LinearPredictive, difference
 
 log = logging.getLogger(__name__)
 
-_OSQP_DEFAULTS = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000, "polishing": True}
+# eps_prim_inf: the default 1e-4 flags feasible problems as infeasible after the large state changes
+# of the thesis's dead-beat-like transients; genuine infeasibility is still detected (tests).
+_OSQP_DEFAULTS = {
+    "verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "eps_prim_inf": 1e-9, "max_iter": 4000, "polishing": True,
+}  # fmt: skip
 _USABLE = {"solved": Status.OK, "solved inaccurate": Status.OK, "maximum iterations reached": Status.MAX_ITER}
 
 
@@ -136,6 +140,7 @@ class QpLinearMpc(LinearPredictive):
         layout = _Layout(Np, Nc, a_pattern, b_pattern, with_du)
         # |V_l|, |V_r| ≤ limit: rows of the Jacobian of the CasADi wheel map, constant in (v, ω).
         wheel_matrix = UnicycleModel(problem.model.axle_length).wheel_matrix
+        self._wheel_matrix = wheel_matrix
         layout.constant_block(layout.n_dyn, wheel_matrix, Nc + 1)
         if with_du:
             layout.difference_block(layout.n_dyn + layout.n_wheel)
@@ -144,7 +149,17 @@ class QpLinearMpc(LinearPredictive):
 
         hessian_u = np.diag(self._Lambda) + difference_matrix(Nc).T @ np.diag(self._R) @ difference_matrix(Nc)
         P = sp.block_diag([sp.diags(self._Q), sp.csc_matrix(hessian_u)], format="csc")
-        self._P_upper = sp.triu(P, format="csc")
+        # The thesis's weights span 14 decades in SI (Q on positions 1e8, Λ on ω 1e-6), which
+        # defeats OSQP's own scaling. Substituting z = D z̃ with D = diag(P)^(-1/2) brings the
+        # Hessian's diagonal to one (in effect the thesis's mm / ms units) before OSQP scales.
+        diagonal = P.diagonal()
+        self._scale = np.where(diagonal > 0, 1.0 / np.sqrt(np.where(diagonal > 0, diagonal, 1.0)), 1.0)
+        scale = sp.diags(self._scale)
+        # Each CSC entry of A is scaled by its column's factor; indices give each entry's column.
+        self._column_scale = self._scale[np.repeat(np.arange(A_matrix.shape[1]), np.diff(A_matrix.indptr))]
+        # Scale the data in place: a sparse product would drop the pattern's explicit zeros.
+        A_matrix.data = A_matrix.data * self._column_scale
+        self._P_upper = sp.triu(scale @ P @ scale, format="csc")
         limit = problem.limits.wheel_speed
         self._lower = np.concatenate([np.zeros(layout.n_dyn), np.full(layout.n_wheel, -limit),
                                       np.full(layout.n_du, -np.inf)])
@@ -166,7 +181,7 @@ class QpLinearMpc(LinearPredictive):
             if j > 0:
                 values[layout.a_slots[j - 1]] = [-A[j][r, c] for r, c in layout.a_pattern]
             values[layout.b_slots[j]] = [-B[j][r, c] for r, c in layout.b_pattern]
-        return values[self._order]
+        return values[self._order] * self._column_scale
 
     def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         start = time.perf_counter()
@@ -189,14 +204,24 @@ class QpLinearMpc(LinearPredictive):
             lower[du], upper[du] = offset - self._du_bound, offset + self._du_bound
         c = np.concatenate([self._u_prev, np.zeros(NU * layout.Nc)])
         q = np.concatenate([-self._Q * plan.targets.ravel(), -(difference_matrix(layout.Nc).T * self._R) @ c])
-        self._solver.update(q=q, l=lower, u=upper, Ax=self._constraint_values(plan.A, plan.B))
+        self._solver.update(q=q * self._scale, l=lower, u=upper, Ax=self._constraint_values(plan.A, plan.B))
         result = self._solver.solve(raise_error=False)
         status = _USABLE.get(result.info.status)
         elapsed = time.perf_counter() - start
-        u = result.x[layout.n_states : layout.n_states + NU] if result.x is not None else np.full(NU, np.nan)
+        inputs = slice(layout.n_states, layout.n_states + NU)
+        u = result.x[inputs] * self._scale[inputs] if result.x is not None else np.full(NU, np.nan)
         if status is None or not np.all(np.isfinite(u)):
             log.warning("t=%.3f s: OSQP returned %r; stopping the robot", t, result.info.status)
             self._remember(np.zeros(NU))
             return Command.stop(Status.FALLBACK, elapsed)
+        u = self._within_wheel_limit(u)
         self._remember(u)
         return Command(float(u[0]), float(u[1]), SolveInfo(status, int(result.info.iter), elapsed))
+
+    def _within_wheel_limit(self, u: np.ndarray) -> np.ndarray:
+        """Clip the wheel speeds to the limit: a guard against the solver's tolerance, never a law."""
+        wheels = self._wheel_matrix @ u
+        limit = self.problem.limits.wheel_speed
+        if np.all(np.abs(wheels) <= limit):
+            return u
+        return np.linalg.solve(self._wheel_matrix, np.clip(wheels, -limit, limit))

@@ -1,0 +1,76 @@
+import csv
+
+import pytest
+
+from nmpc_khepera.errors import ProblemError, UnknownNameError
+from nmpc_khepera.metrics import TIMING_KEYS
+from nmpc_khepera.sweep import EXPERIMENTS, Experiment, ProgressBar, RunSpec, run_experiment, sweep
+
+SMALL = Experiment(
+    name="small",
+    description="three short runs",
+    runs=(
+        RunSpec("a", "sine", "lmpc-thetaref", ("steps=30",), "g1"),
+        RunSpec("b", "x_axis", "lmpc-du", ("steps=30", "x0=-0.04,0.06,3.93"), "g1"),
+        RunSpec("c", "point_to_point", "lmpc-qp", ("steps=20",), "g2"),
+    ),
+)
+
+
+def comparable(results):
+    return [{k: v for k, v in r.metrics.items() if k not in TIMING_KEYS} for r in results]
+
+
+def test_one_and_two_workers_give_identical_metrics():
+    one = run_experiment(SMALL, workers=1, progress=False)
+    two = run_experiment(SMALL, workers=2, progress=False)
+    assert comparable(one) == comparable(two)
+    assert [r.spec.label for r in two] == ["a", "b", "c"]
+
+
+def test_sweep_writes_csv_figures_and_summary(tmp_path, capsys):
+    sweep(SMALL, tmp_path / "out", progress=False)
+    out = tmp_path / "out"
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert [r["label"] for r in rows] == ["a", "b", "c"]
+    assert rows[1]["overrides"] == "steps=30;x0=-0.04,0.06,3.93" and rows[2]["controller"] == "lmpc-qp"
+    assert float(rows[0]["rms_position_error_m"]) > 0
+    for group in ("g1", "g2"):
+        assert {p.name for p in (out / group).iterdir()} == {"path.png", "errors.png", "inputs.png"}
+    summary = (out / "summary.md").read_text()
+    assert "## g1" in summary and "| b |" in summary
+    assert summary in capsys.readouterr().out
+
+
+def test_bad_runs_fail_before_anything_runs(tmp_path):
+    bad = Experiment("bad", "", (RunSpec("a", "sine", "lmpc-thetaref", ("horizon.Nc=99",)),))
+    with pytest.raises(ProblemError, match="horizon.Nc"):
+        sweep(bad, tmp_path / "out", progress=False)
+    with pytest.raises(UnknownNameError, match="controller"):
+        sweep(Experiment("bad", "", (RunSpec("a", "sine", "nope"),)), tmp_path / "out", progress=False)
+    with pytest.raises(ProblemError, match="--workers"):
+        run_experiment(SMALL, workers=0)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_thesis_experiment_has_the_structure_of_tables_2_to_6():
+    experiment = EXPERIMENTS.load("thesis_mpc")
+    assert experiment.groups == ["table2_q_cases", "table3_horizons", "table4_sine", "table5_x_axis",
+                                 "table6_y_axis"]
+    by_group = {g: [r for r in experiment.runs if r.group == g] for g in experiment.groups}
+    assert [r.label for r in by_group["table2_q_cases"]] == [f"Q case {c}" for c in "ABCDE"]
+    assert len(by_group["table3_horizons"]) == 4
+    assert all(len(by_group[g]) == 4 for g in ("table4_sine", "table5_x_axis", "table6_y_axis"))
+    case_d = by_group["table2_q_cases"][3].build()
+    assert len(case_d.weights.Q) == 18 and case_d.weights.Q[0] == 600e6 and case_d.weights.Q[-1] == 100.0
+    assert by_group["table5_x_axis"][2].build().x0 == pytest.approx((-0.06, -0.04, -1.5707963267948966))
+
+
+def test_progress_bar_in_a_log(tmp_path):
+    log = open(tmp_path / "log.txt", "w+")
+    bar = ProgressBar(20, "sweep x", stream=log)
+    for done in range(1, 21):
+        bar.update(done)
+    log.seek(0)
+    lines = log.read().splitlines()
+    assert len(lines) == 11 and lines[-1].startswith("sweep x [") and "20/20" in lines[-1]

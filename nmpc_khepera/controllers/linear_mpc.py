@@ -20,7 +20,9 @@ Two input forms:
     (D û − c = (u(k) − u(k−1), u(k+1) − u(k), …)).
 ``form=increment`` (App. B.2, B.5, C.2)
     x̂ = Z x(k) + M u(k−1) + F_Δ Δû, J = (r − x̂)ᵀ Q (r − x̂) + Δûᵀ Λ Δû and
-    u(k) = u(k−1) + kᵀ (r − x̂⁰), x̂⁰ = Z x(k) + M u(k−1) (eq. 104).
+    u(k) = u(k−1) + kᵀ (r − x̂⁰), x̂⁰ = Z x(k) + M u(k−1) (eq. 104). Since
+    Δû = D û − c, this is J1 with no weight on û and Λ on the increments, and
+    it is solved as such (the tests check it against eq. 104 with M and F_Δ).
 
 Corrections of the free response x̂⁰ (``correction=``):
 
@@ -55,19 +57,24 @@ The closed form is unconstrained: ``limits.wheel_speed`` is not enforced here
 
 from __future__ import annotations
 
+import abc
 import enum
 import time
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 import scipy.linalg
 
 from ..command import Command, SolveInfo, Status
+from ..errors import ProblemError
+from ..fastcall import FastFunction
 from ..model import NU, NX, Discretisation, UnicycleModel, wrap_angle
 from ..problem import Problem
 from ..references import Reference
 from ..trajectory_generator import OnlineLinearTrajectory
 from .base import Controller
+from .linear_kernel import condensed_solver, from_reference, preview_function
 
 
 class HeadingSource(enum.Enum):
@@ -239,23 +246,14 @@ def solve_condensed(
     return scipy.linalg.solve(hessian, gradient, assume_a="pos")
 
 
-@dataclass(frozen=True)
-class LinearPlan:
-    """One step's linear prediction problem.
-
-    The prediction is x̂ = x̂⁰ + F̲ u with F̲ built from ``A`` and ``B``;
-    ``free_response`` is x̂⁰, which includes the corrections.
-    """
-
-    targets: np.ndarray  # (Np, 3) r(k+1) … r(k+Np), headings continuous with the current one
-    free_response: np.ndarray  # (Np, 3) x̂⁰(k+1) … x̂⁰(k+Np)
-    A: np.ndarray  # (Np, 3, 3)
-    B: np.ndarray  # (Np, 3, 2)
-    stop: bool  # the trajectory generator reached its stop ball
-
-
 class LinearPredictive(Controller):
-    """Shared machinery of the linear MPC family: preview, B(θ) from CasADi, corrections."""
+    """Shared machinery of the linear MPC family.
+
+    Holds the weights, u(k−1) and the corrections, and evaluates the
+    subclass's CasADi kernel (inputs x, targets, headings, u(k−1), d̂, offset)
+    either on the reference's preview (generated into the same function) or
+    on the §8 generator's targets.
+    """
 
     Params = LinearMpcParams
 
@@ -265,98 +263,101 @@ class LinearPredictive(Controller):
         self._Np, self._Nc = Np, Nc
         self._h = problem.prediction_dt
         self._Q = np.resize(np.asarray(problem.weights.Q, dtype=float), NX * Np)
-        self._Lambda = np.resize(np.asarray(problem.weights.Lambda, dtype=float), NU * (Nc + 1))
-        self._R = np.resize(np.asarray(problem.weights.R, dtype=float), NU * (Nc + 1))
+        Lambda = np.resize(np.asarray(problem.weights.Lambda, dtype=float), NU * (Nc + 1))
+        R = np.resize(np.asarray(problem.weights.R, dtype=float), NU * (Nc + 1))
+        if self.params.form is InputForm.INCREMENT:
+            if np.any(R):
+                raise ProblemError("weights.R: the Δu form weighs the increments with weights.Lambda; "
+                                   "valid: weights.R=0,0")
+            # J of App. C.2 is J1 with no weight on û and Λ on Δû = D û − c (same minimiser).
+            Lambda, R = np.zeros_like(Lambda), Lambda
+        self._Lambda, self._R = Lambda, R
         self._T = hold_matrix(Np, Nc)
+        self._D = difference_matrix(Nc)
         self._jacobians = UnicycleModel(problem.model.axle_length).jacobians(Discretisation.EULER)
+        theta = ca.SX.sym("theta")
+        _, B = self._jacobians(ca.vertcat(0, 0, theta), ca.DM.zeros(NU), self._h)
+        self._input_matrix = FastFunction(ca.Function("input_matrix", [theta], [ca.densify(B)]))
         self._generator = self.params.trajectory_generator if self.params.generator else None
         self._u_prev = np.asarray(problem.u0, dtype=float)
         self._previous: tuple[np.ndarray, np.ndarray] | None = None  # x(k−1), B(θ(k−1))
         self.disturbance = np.zeros(NU)
+        self._kernel = self.build_kernel()
+        self._on_targets = FastFunction(self._kernel)
+        self._on_reference: dict[int, tuple[Reference, FastFunction]] = {}
 
-    def linear_model(self, headings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A(k+j), B(k+j) of the Euler step at θ = ``headings[j]`` and u = 0; shapes (N, 3, 3), (N, 3, 2)."""
-        count = len(headings)
-        states = np.zeros((NX, count))
-        states[2] = headings
-        A, B = self._jacobians(states, np.zeros((NU, count)), self._h)
-        A = np.asarray(A).reshape(NX, count, NX).transpose(1, 0, 2)
-        B = np.asarray(B).reshape(NX, count, NU).transpose(1, 0, 2)
-        return A, B
+    @abc.abstractmethod
+    def build_kernel(self) -> ca.Function:
+        """The per-step function of (x, targets, headings, u_prev, disturbance, offset)."""
 
-    def _targets(self, t: float, x_hat: np.ndarray, reference: Reference) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Reference poses at k+1 … k+Np, headings for B(θ) at k … k+Np−1, and the stop flag."""
-        if self._generator is not None:
-            target = reference.pose(t)[0]
-            plan = self._generator.plan(x_hat, target, self._h, self._Np)
-            return plan.poses, np.full(self._Np, x_hat[2]), plan.stop
-        preview = reference.pose(t + self._h * np.arange(self._Np + 1))
-        targets = preview[1:].copy()
-        # Heading targets continue from the current heading without 2π jumps.
-        targets[:, 2] = np.unwrap(np.concatenate([[x_hat[2]], targets[:, 2]]))[1:]
-        if self.params.heading is HeadingSource.MEASURED:
-            return targets, np.full(self._Np, x_hat[2]), False
-        return targets, preview[:-1, 2], False
+    def _reference_kernel(self, reference: Reference) -> FastFunction:
+        entry = self._on_reference.get(id(reference))
+        if entry is None or entry[0] is not reference:
+            measured = self.params.heading is HeadingSource.MEASURED
+            preview = preview_function(reference, self._h, self._Np, measured)
+            entry = (reference, FastFunction(from_reference(self._kernel, preview)))
+            self._on_reference[id(reference)] = entry
+        return entry[1]
 
-    def _one_step_error(self, x_hat: np.ndarray) -> np.ndarray:
-        """e(k) = x(k) − x̂(k | k−1) of the Euler model with the estimated disturbance."""
-        if self._previous is None:
-            return np.zeros(NX)
-        x_prev, B_prev = self._previous
-        error = x_hat - (x_prev + B_prev @ (self._u_prev + self.disturbance))
-        error[2] = wrap_angle(error[2])
-        return error
+    def evaluate(self, t: float, x_hat: np.ndarray, reference: Reference) -> list[np.ndarray] | None:
+        """The kernel's outputs for this sample, or ``None`` inside the generator's stop ball."""
+        disturbance, offset = self.corrections(x_hat)
+        if self._generator is None:
+            return self._reference_kernel(reference)(t, x_hat, self._u_prev, disturbance, offset)
+        plan = self._generator.plan(x_hat, reference.pose(t)[0], self._h, self._Np)
+        if plan.stop:
+            return None
+        headings = np.full(self._Np, x_hat[2])
+        return self._on_targets(x_hat, plan.poses.ravel(), headings, self._u_prev, disturbance, offset)
 
-    def plan(self, t: float, x_hat: np.ndarray, reference: Reference) -> LinearPlan:
-        """Build this step's prediction problem and update the corrections."""
-        targets, headings, stop = self._targets(t, x_hat, reference)
-        A, B = self.linear_model(headings)
+    def corrections(self, x_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Update the correction from e(k) = x(k) − x̂(k | k−1); return (d̂, offset) for this step.
+
+        ``offset`` is App. B.3's e(k) (zero otherwise); d̂ is the disturbance estimate
+        (zero unless ``correction=disturbance``).
+        """
         correction = self.params.correction
         offset = np.zeros(NX)
-        if correction is not Correction.NONE:
-            error = self._one_step_error(x_hat)
+        if correction is Correction.NONE:
+            return self.disturbance, offset
+        if self._previous is not None:
+            x_prev, B_prev = self._previous
+            error = x_hat - (x_prev + B_prev @ (self._u_prev + self.disturbance))
+            error[2] = wrap_angle(error[2])
             if correction is Correction.MODEL_ERROR:
                 offset = error
-            elif self._previous is not None:
-                B_prev = self._previous[1]
+            else:
                 step = np.linalg.lstsq(B_prev, error, rcond=None)[0]
                 self.disturbance = self.disturbance + self.params.disturbance_gain * step
-            _, B_now = self.linear_model(np.array([x_hat[2]]))
-            self._previous = (x_hat.copy(), B_now[0])
-        # Free response x̂⁰: the model from x(k) with zero input, plus the disturbance held over
-        # the horizon (offset-free form) and the constant model error (App. B.3).
-        free = np.empty((self._Np, NX))
-        state = x_hat
-        for j in range(self._Np):
-            state = A[j] @ state + B[j] @ self.disturbance
-            free[j] = state + offset
-        return LinearPlan(targets, free, A, B, stop)
+        B_now = self._input_matrix(x_hat[2])[0].reshape((NX, NU), order="F").copy()
+        self._previous = (x_hat.copy(), B_now)
+        return self.disturbance, offset
 
     def _remember(self, u: np.ndarray) -> None:
         self._u_prev = np.asarray(u, dtype=float).copy()
 
 
 class LinearMpc(LinearPredictive):
-    """Closed-form linear MPC: ``lmpc-thetaref``, ``lmpc-thetameas``, ``lmpc-du``, ``lmpc-offset-free``."""
+    """Closed-form linear MPC: ``lmpc-thetaref``, ``lmpc-thetameas``, ``lmpc-du``, ``lmpc-offset-free``.
+
+    Each step is one call of a CasADi function generated in :meth:`reset`
+    (:mod:`.linear_kernel`): preview, B(θ), condensing and the solve.
+    """
 
     name = "lmpc"
     summary = "thesis linear MPC, closed form"
 
+    def build_kernel(self) -> ca.Function:
+        return condensed_solver(self._jacobians, self._h, self._Np, self._T, self._D, self._Q, self._Lambda,
+                                self._R)
+
     def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         start = time.perf_counter()
         x_hat = np.asarray(x_hat, dtype=float)
-        plan = self.plan(t, x_hat, reference)
-        if plan.stop:
+        outputs = self.evaluate(t, x_hat, reference)
+        if outputs is None:
             self._remember(np.zeros(NU))
             return Command.stop(Status.STOPPED, time.perf_counter() - start)
-        error = (plan.targets - plan.free_response).ravel()
-        _, F_full = prediction_matrices(plan.A, plan.B)
-        if self.params.form is InputForm.ABSOLUTE:
-            u_hat = solve_condensed(F_full @ self._T, error, self._Q, self._Lambda, self._R, self._u_prev)
-            u = u_hat[:NU]
-        else:
-            M, F_increment = increment_matrices(F_full, self._Nc)
-            du_hat = solve_condensed(F_increment, error - M @ self._u_prev, self._Q, self._Lambda)
-            u = self._u_prev + du_hat[:NU]
+        u = outputs[0][:NU].copy()
         self._remember(u)
         return Command(float(u[0]), float(u[1]), SolveInfo(Status.OK, 1, time.perf_counter() - start))

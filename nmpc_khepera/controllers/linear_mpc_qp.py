@@ -23,6 +23,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -32,7 +33,8 @@ from ..errors import ProblemError
 from ..model import NU, NX, UnicycleModel
 from ..problem import Problem
 from ..references import Reference
-from .linear_mpc import InputForm, LinearMpcParams, LinearPredictive, difference_matrix
+from .linear_kernel import qp_data_function
+from .linear_mpc import InputForm, LinearMpcParams, LinearPredictive
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +132,18 @@ class QpLinearMpc(LinearPredictive):
     Params = QpParams
 
     def reset(self, problem: Problem) -> None:
-        super().reset(problem)
+        super().reset(problem)  # builds the kernel, and with it the QP's matrices
+        settings = {**_OSQP_DEFAULTS, **problem.solver}
+        self._solver = osqp.OSQP()
+        try:
+            self._solver.setup(self._P_upper, np.zeros(self._layout.n_vars), self._A_matrix, self._lower,
+                               self._upper, **settings)
+        except (ValueError, TypeError) as exc:
+            raise ProblemError(f"solver: OSQP rejected the settings {problem.solver}: {exc}") from exc
+
+    def build_kernel(self) -> ca.Function:
+        """Lay out the sparse QP and generate the function of its per-step data."""
+        problem = self.problem
         Np, Nc = self._Np, self._Nc
         a_sparsity = self._jacobians.sparsity_out(0)
         b_sparsity = self._jacobians.sparsity_out(1)
@@ -147,7 +160,7 @@ class QpLinearMpc(LinearPredictive):
         A_matrix, self._coo_values, self._order = layout.matrix()
         self._layout = layout
 
-        hessian_u = np.diag(self._Lambda) + difference_matrix(Nc).T @ np.diag(self._R) @ difference_matrix(Nc)
+        hessian_u = np.diag(self._Lambda) + self._D.T @ np.diag(self._R) @ self._D
         P = sp.block_diag([sp.diags(self._Q), sp.csc_matrix(hessian_u)], format="csc")
         # The thesis's weights span 14 decades in SI (Q on positions 1e8, Λ on ω 1e-6), which
         # defeats OSQP's own scaling. Substituting z = D z̃ with D = diag(P)^(-1/2) brings the
@@ -166,45 +179,29 @@ class QpLinearMpc(LinearPredictive):
         self._upper = np.concatenate([np.zeros(layout.n_dyn), np.full(layout.n_wheel, limit),
                                       np.full(layout.n_du, np.inf)])
         self._du_bound = np.tile([self.params.du_max_v, self.params.du_max_omega], Nc + 1)
-        settings = {**_OSQP_DEFAULTS, **problem.solver}
-        self._solver = osqp.OSQP()
-        try:
-            self._solver.setup(self._P_upper, np.zeros(layout.n_vars), A_matrix, self._lower, self._upper,
-                               **settings)
-        except (ValueError, TypeError) as exc:
-            raise ProblemError(f"solver: OSQP rejected the settings {problem.solver}: {exc}") from exc
-
-    def _constraint_values(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        values = self._coo_values.copy()
-        layout = self._layout
-        for j in range(layout.Np):
-            if j > 0:
-                values[layout.a_slots[j - 1]] = [-A[j][r, c] for r, c in layout.a_pattern]
-            values[layout.b_slots[j]] = [-B[j][r, c] for r, c in layout.b_pattern]
-        return values[self._order] * self._column_scale
+        self._A_matrix = A_matrix
+        return qp_data_function(
+            self._jacobians, self._h, Np, self._coo_values, layout.a_slots, layout.b_slots, a_pattern, b_pattern,
+            self._order, self._column_scale, self._scale, self._Q, self._D, self._R,
+        )
 
     def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         start = time.perf_counter()
         x_hat = np.asarray(x_hat, dtype=float)
-        plan = self.plan(t, x_hat, reference)
-        if plan.stop:
+        outputs = self.evaluate(t, x_hat, reference)
+        if outputs is None:
             self._remember(np.zeros(NU))
             return Command.stop(Status.STOPPED, time.perf_counter() - start)
+        Ax, q, rhs = outputs
         layout = self._layout
-        free = plan.free_response
-        # Right-hand side of the dynamics: x̂⁰_{j+1} − A_j x̂⁰_j for j ≥ 1; x_0 = x(k) is data, not a
-        # variable, so the first block is x̂⁰_1 itself.
-        previous = np.vstack([np.zeros(NX), free[:-1]])
-        rhs = (free - np.einsum("jrc,jc->jr", plan.A, previous)).ravel()
-        lower, upper = self._lower.copy(), self._upper.copy()
+        lower, upper = self._lower, self._upper
         lower[: layout.n_dyn] = upper[: layout.n_dyn] = rhs
         if layout.n_du:
             du = slice(layout.n_dyn + layout.n_wheel, None)
-            offset = np.concatenate([self._u_prev, np.zeros(NU * layout.Nc)])
-            lower[du], upper[du] = offset - self._du_bound, offset + self._du_bound
-        c = np.concatenate([self._u_prev, np.zeros(NU * layout.Nc)])
-        q = np.concatenate([-self._Q * plan.targets.ravel(), -(difference_matrix(layout.Nc).T * self._R) @ c])
-        self._solver.update(q=q * self._scale, l=lower, u=upper, Ax=self._constraint_values(plan.A, plan.B))
+            lower[du], upper[du] = -self._du_bound, self._du_bound
+            lower[layout.n_dyn + layout.n_wheel : layout.n_dyn + layout.n_wheel + NU] += self._u_prev
+            upper[layout.n_dyn + layout.n_wheel : layout.n_dyn + layout.n_wheel + NU] += self._u_prev
+        self._solver.update(q=q, l=lower, u=upper, Ax=Ax)
         result = self._solver.solve(raise_error=False)
         status = _USABLE.get(result.info.status)
         elapsed = time.perf_counter() - start

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..command import Command
+from ..fastcall import FastFunction
 from ..model import AXLE_LENGTH_M, Discretisation, UnicycleModel
 from ..problem import Mismatch
 
@@ -28,7 +29,7 @@ class IdealPlant:
     def __init__(self, axle_length: float = AXLE_LENGTH_M, mismatch: Mismatch | None = None) -> None:
         self.model = UnicycleModel(axle_length)
         self.mismatch = mismatch or Mismatch()
-        self._step = self.model.step(Discretisation.ARCS)
+        self._step = FastFunction(self.model.step(Discretisation.ARCS))
         self.state = np.zeros(3)
 
     def reset(self, x0) -> np.ndarray:
@@ -39,5 +40,5 @@ class IdealPlant:
     def apply(self, command: Command, dt: float) -> np.ndarray:
         """Hold ``command`` for ``dt`` seconds and return the new pose."""
         applied = [self.mismatch.v_gain * command.v, command.omega + self.mismatch.omega_bias]
-        self.state = np.asarray(self._step(self.state, applied, dt)).ravel()
+        self.state = self._step(self.state, applied, dt)[0].copy()
         return self.state.copy()

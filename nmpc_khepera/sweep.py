@@ -7,7 +7,8 @@ The sweep validates every run first, runs them (in worker processes when
 ``workers > 1``), and writes
 
 * ``results.csv``: one row of metrics per run, in the experiment's order;
-* ``<group>/path.png``, ``errors.png``, ``inputs.png``: the group's runs overlaid;
+* ``<group>/path.png``, ``errors.png``, ``inputs.png``: the group's runs overlaid,
+  and ``<group>/<label>.csv``: each run's ``trajectory.csv``;
 * ``summary.md``: a table of RMS and final errors per group (also printed).
 
 Results do not depend on the number of workers: every run is deterministic
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import csv
+import dataclasses
 import json
 import multiprocessing
 import sys
@@ -73,6 +75,11 @@ class Experiment:
     description: str
     runs: tuple[RunSpec, ...]
     log_time_groups: tuple[str, ...] = field(default_factory=tuple)
+
+    def with_overrides(self, *extra: str) -> "Experiment":
+        """The same experiment with ``extra`` assignments appended to every run (e.g. ``steps=50``)."""
+        runs = tuple(dataclasses.replace(spec, overrides=(*spec.overrides, *extra)) for spec in self.runs)
+        return dataclasses.replace(self, runs=runs)
 
     @property
     def groups(self) -> list[str]:
@@ -172,6 +179,11 @@ def run_experiment(
     return [RunResult(spec, *outcome) for spec, outcome in zip(specs, outcomes)]
 
 
+def _slug(label: str) -> str:
+    """A file name from a run label."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in label).strip("_") or "run"
+
+
 def write_results(experiment: Experiment, results: Sequence[RunResult], directory: Path) -> str:
     """Write ``results.csv``, the group figures and ``summary.md``; return the summary."""
     directory = Path(directory)
@@ -188,6 +200,8 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
         members = [r for r in results if r.spec.group == group]
         folder = directory / group
         folder.mkdir()
+        for result in members:
+            result.trajectory.write_csv(folder / f"{_slug(result.spec.label)}.csv")
         plot_all([(r.spec.label, r.trajectory) for r in members], folder, f"{experiment.name}: {group}",
                  log_time=group in experiment.log_time_groups)
         sections.append(f"## {group}\n\n" + markdown_table([(r.spec.label, r.metrics) for r in members]))

@@ -1,15 +1,18 @@
 from nmpc_khepera.controllers import CONTROLLERS
 from nmpc_khepera.demo import run_demo
+from nmpc_khepera.problem import list_problems
 
 
 def test_demo_writes_every_run_and_the_summary(tmp_path, capsys):
-    summary = run_demo(tmp_path / "out", steps=40)
+    summary = run_demo(tmp_path / "out", steps=30, workers=1)
     out = tmp_path / "out"
-    for problem in ("sine", "x_axis", "y_axis", "circle", "figure_eight"):
+    for problem in list_problems():
+        folder = out / "all_controllers" / problem.name
+        assert (folder / "path.png").is_file()
         for controller in CONTROLLERS:
-            assert (out / f"{problem}-{controller}" / "trajectory.csv").is_file()
-            assert f"| {problem} / {controller} |" in summary
-    assert (out / "thesis_table5_x_axis" / "errors.png").is_file()
-    assert (out / "thesis_table3_sine" / "summary.md").is_file()
+            assert (folder / f"{controller}.csv").is_file()
+        assert f"## {problem.name}" in summary
+    assert (out / "sweep-thesis_mpc" / "table5_x_axis" / "errors.png").is_file()
+    assert (out / "sweep-mpc_mismatch" / "results.csv").is_file()
     assert (out / "summary.md").read_text() == summary
     assert summary in capsys.readouterr().out

@@ -35,8 +35,8 @@ def test_sweep_writes_csv_figures_and_summary(tmp_path, capsys):
     assert [r["label"] for r in rows] == ["a", "b", "c"]
     assert rows[1]["overrides"] == "steps=30;x0=-0.04,0.06,3.93" and rows[2]["controller"] == "lmpc-qp"
     assert float(rows[0]["rms_position_error_m"]) > 0
-    for group in ("g1", "g2"):
-        assert {p.name for p in (out / group).iterdir()} == {"path.png", "errors.png", "inputs.png"}
+    assert {p.name for p in (out / "g1").iterdir()} == {"path.png", "errors.png", "inputs.png", "a.csv", "b.csv"}
+    assert {p.name for p in (out / "g2").iterdir()} == {"path.png", "errors.png", "inputs.png", "c.csv"}
     summary = (out / "summary.md").read_text()
     assert "## g1" in summary and "| b |" in summary
     assert summary in capsys.readouterr().out

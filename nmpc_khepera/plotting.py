@@ -35,6 +35,8 @@ def path_figure(runs: Runs, title: str = ""):
     fig, ax = plt.subplots(figsize=(6.4, 5.6))
     _, first = runs[0]
     ax.plot(first.x_ref, first.y_ref, "k--", lw=1.2, label="reference")
+    # A fixed-point reference is a single point: mark where the reference ends.
+    ax.plot(first.x_ref[-1], first.y_ref[-1], "kx", ms=9, mew=2, label="reference end")
     for label, run in runs:
         (line,) = ax.plot(run.x, run.y, lw=1.4, label=label)
         ax.plot(run.x[0], run.y[0], "o", color=line.get_color(), ms=6, mfc="none")

@@ -16,7 +16,7 @@ def test_figures_have_units_legends_and_reference():
     (ax,) = fig.axes
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
-    assert labels[:3] == ["reference", "a", "b"] and "start" in labels and "end" in labels
+    assert labels[:4] == ["reference", "reference end", "a", "b"] and "start" in labels and "end" in labels
     fig = errors_figure(data, log_time=True)
     assert [a.get_ylabel() for a in fig.axes] == ["x − x_ref [mm]", "y − y_ref [mm]", "θ − θ_ref [rad]"]
     assert fig.axes[-1].get_xlabel().startswith("t [s]") and fig.axes[-1].get_xscale() == "symlog"

@@ -129,3 +129,21 @@ def test_module_and_console_script_entry_points(tmp_path):
                             capture_output=True, text=True, cwd=tmp_path)
     assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_sweep_command_and_its_errors(capsys, in_tmp, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("experiments")
+    (folder / "tiny.py").write_text(
+        "from nmpc_khepera.sweep import Experiment, RunSpec\n"
+        "EXPERIMENT = Experiment('tiny', 'two runs', (RunSpec('a', 'sine', 'lmpc-thetaref', ('steps=10',)),"
+        " RunSpec('b', 'sine', 'lmpc-du', ('steps=10',))))\n"
+    )
+    code, out, err = invoke(capsys, "sweep", "tiny", "--experiments", str(folder), "--out", "sw")
+    assert code == 0, err
+    assert (in_tmp / "sw" / "results.csv").read_text().count("\n") == 3
+    assert "| b |" in out
+    for args, needle in [(["sweep", "nosuch"], "unknown name 'nosuch'; valid:"),
+                         (["sweep", "tiny", "--experiments", str(folder), "--workers", "0"], "--workers: must be ≥ 1")]:
+        code, _, err = invoke(capsys, *args, "--out", "other")
+        assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err
+    assert not (in_tmp / "other").exists()

@@ -33,23 +33,32 @@ Corrections of the free response x̂⁰ (``correction=``):
     from the one-step prediction error, d̂ ← d̂ + γ B⁺ (x(k) − x̂(k | k−1)),
     and predicts with it held over the horizon: x̂⁰ += F̲ (d̂, …, d̂).
 
-Steady state under a plant–model mismatch (a constant bias b on ω, measured
-by ``tests/test_linear_mpc.py`` and ``experiments/mpc_mismatch.py``):
+Steady state under a plant–model mismatch: a constant bias b = 0.2 rad/s
+on ω in the plant, x-axis problem (h = 10 ms, Q = 10⁴ converted), mean
+|heading error| over the last 2 s. Measured by
+``tests/test_linear_mpc.py::test_mismatch_steady_errors_and_the_offset_free_variant``
+and ``nmpc-khepera sweep mpc_mismatch``:
 
-* ``absolute`` is a proportional law, u = kᵀ(r − x̂⁰): holding θ needs
-  ω = −b, so a heading error of about b / k_θ remains.
-* ``increment`` does not remove it either. Its integrator stops when
-  kᵀ(r − x̂⁰) = 0, i.e. when the *model's* prediction from u(k−1) matches r.
-  With ω(k−1) = −b the bias-free model predicts a heading that keeps turning
-  at −b, so the balance is struck at a heading error of the order of b times
-  the horizon's mean look-ahead time: the thesis's zero steady-state error
-  (App. C.2) holds only for a perfect model.
-* ``model_error`` adds the one-step error e(k) ≈ (0, 0, h b) as a constant
-  over the horizon, whereas the true error grows as j h b with the step j:
-  the offset shrinks but stays.
-* ``disturbance`` puts the bias into the model, so the prediction with
-  u(k−1) = (v, −b̂) is exact in steady state and the Δu integrator drives the
-  heading error to zero.
+* ``lmpc-thetaref`` (J1, ``absolute``): 2.0e-3 rad. With the thesis's heavy
+  weights the law is nearly dead-beat: it aims θ(k+1) at θ_ref, and the plant
+  then adds one sample of bias, h·b = 2e-3 rad.
+* ``lmpc-du`` (``increment``): 2.0e-3 rad as well. App. C.2's argument for
+  zero steady-state error says that u stops changing only when r = x̂⁰.
+  But x̂⁰ is the *model's* prediction from u(k−1), and the model has no bias.
+  Holding θ needs ω(k−1) = −b, and the bias-free model then predicts that θ
+  keeps turning at −b. So the integrator settles where the predicted drift
+  balances the heading error, not where the measured error is zero. The
+  claim holds only for a perfect model.
+* ``lmpc-du`` + ``model_error`` (App. B.3): 4e-9 rad. Adding e(k) ≈ (0, 0, h b)
+  to every prediction nearly cancels the first step's error. The true error
+  grows as j·h·b along the horizon while the correction stays constant, so a
+  small residue remains.
+* ``lmpc-offset-free`` (``disturbance``): below 1e-15 rad. The bias is in the
+  model (d̂ → b), so the prediction from u(k−1) = (v, −b̂) is exact and the Δu
+  integrator removes the error.
+
+The 18 mm lateral offset stays in every variant. It is structural: B(θ_ref)
+cannot move the robot sideways (thesis Fig. 20–21).
 
 The closed form is unconstrained: ``limits.wheel_speed`` is not enforced here
 (``lmpc-qp`` enforces it).

@@ -17,12 +17,12 @@ from pathlib import Path
 from typing import Sequence
 
 from . import __version__
-from .controllers import CONTROLLERS, make_controller
+from .controllers import CONTROLLERS, configure, make_controller
 from .errors import NmpcKheperaError, ProblemError
 from .loop import run
 from .output import atomic_directory, markdown_table, run_metrics, write_run
 from .plotting import plot_all
-from .problem import PlantKind, Problem, apply_overrides, describe, list_problems, load_problem, parse_vector
+from .problem import PlantKind, Problem, describe, list_problems, load_problem, parse_vector
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -97,9 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _build_problem(args: argparse.Namespace) -> Problem:
-    problem = load_problem(args.problem, args.problem_dirs)
-    problem = apply_overrides(problem, args.overrides)
+def _build_problem(args: argparse.Namespace, controller: str) -> Problem:
+    """The problem as ``controller`` runs it: its defaults, then --set, --x0 and --plant."""
+    problem = configure(load_problem(args.problem, args.problem_dirs), controller, args.overrides)
     if args.x0 is not None:
         problem = dataclasses.replace(problem, x0=parse_vector(args.x0, "--x0", 3))
     if args.plant is not None:
@@ -139,7 +139,7 @@ def _cmd_problems(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    problem = _build_problem(args)
+    problem = _build_problem(args, args.controller)
     make_controller(args.controller, problem.controller)  # every check before anything is written
     out = args.out or Path("out") / f"{problem.name}-{args.controller}"
     trajectory, metrics = _simulate_one(problem, args.controller, args.seed)
@@ -155,12 +155,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    problem = _build_problem(args)
     names = _controller_names(args.controllers)
-    for name in names:
+    problems = {name: _build_problem(args, name) for name in names}
+    for name, problem in problems.items():
         make_controller(name, problem.controller)
+    problem = problems[names[0]]
     out = args.out or Path("out") / f"{problem.name}-compare"
-    results = [(name, *_simulate_one(problem, name, args.seed)) for name in names]
+    results = [(name, *_simulate_one(problems[name], name, args.seed)) for name in names]
     table = markdown_table([(name, metrics) for name, _, metrics in results])
     with atomic_directory(out) as scratch:
         for name, trajectory, metrics in results:

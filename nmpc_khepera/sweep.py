@@ -29,12 +29,12 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from .catalog import Catalog
-from .controllers import make_controller
+from .controllers import configure, make_controller
 from .errors import ProblemError
 from .loop import run
 from .output import atomic_directory, markdown_table, run_metrics
 from .plotting import plot_all
-from .problem import Problem, apply_overrides, load_problem
+from .problem import Problem, load_problem
 from .trajectory import Trajectory
 
 
@@ -63,8 +63,8 @@ class RunSpec:
     group: str = "all"
 
     def build(self, extra_dirs: Iterable[Path] = ()) -> Problem:
-        """The problem with the overrides applied (validated)."""
-        return apply_overrides(load_problem(self.problem, extra_dirs), self.overrides)
+        """The problem as the controller runs it: its defaults, then the overrides (validated)."""
+        return configure(load_problem(self.problem, extra_dirs), self.controller, self.overrides)
 
 
 @dataclass(frozen=True)

@@ -8,21 +8,46 @@ MPCs is one parametrised class, not copies.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 from ..errors import UnknownNameError
+from ..problem import Problem, apply_overrides
 from .base import Controller
 from .linear_mpc import LinearMpc
 from .linear_mpc_qp import QpLinearMpc
+from .nmpc import Nmpc
 
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A registered controller: its class, preset parameters and one-line summary."""
+    """A registered controller.
+
+    Parameters
+    ----------
+    cls : type
+        The controller class.
+    summary : str
+        One line for listings.
+    preset : mapping
+        ``controller.<param>`` values the name stands for.
+    problem_defaults : tuple of str
+        ``KEY=VALUE`` settings applied to a problem before the user's own
+        ``--set`` overrides: the controller's own horizon and weights, where
+        the problem's (the thesis's linear-MPC tuning) do not fit it.
+    """
 
     cls: type[Controller]
     summary: str
     preset: Mapping[str, Any] = field(default_factory=dict)
+    problem_defaults: tuple[str, ...] = ()
+
+
+#: The nonlinear MPCs' own grid and weights: a 2 s look-ahead (20 × 0.1 s). With the thesis's
+#: 0.1 s horizon and heavy heading weight the lateral error freezes as in the linear MPC.
+NMPC_DEFAULTS = (
+    "horizon.Np=20", "horizon.Nc=19", "horizon.dt=0.1",
+    "weights.Q=1000,1000,1", "weights.Lambda=0.1,0.01", "weights.R=0,0",
+)  # fmt: skip
 
 
 #: Registry of controllers by CLI name.
@@ -39,16 +64,28 @@ CONTROLLERS: dict[str, ControllerSpec] = {
         {"form": "increment", "correction": "disturbance"},
     ),
     "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as a sparse OSQP QP with wheel-speed (and Δu) bounds"),
+    "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT, sqpmethod or fatrop)",
+                           problem_defaults=NMPC_DEFAULTS),
 }  # fmt: skip
+
+
+def lookup(name: str) -> ControllerSpec:
+    """The registry entry of ``name``; the error lists the valid names."""
+    try:
+        return CONTROLLERS[name]
+    except KeyError:
+        raise UnknownNameError(f"controller: unknown name {name!r}; valid: {', '.join(CONTROLLERS)}") from None
+
+
+def configure(problem: Problem, name: str, overrides: Iterable[str] = ()) -> Problem:
+    """``problem`` as controller ``name`` runs it: its defaults, then the user's overrides."""
+    return apply_overrides(apply_overrides(problem, lookup(name).problem_defaults), overrides)
 
 
 def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Controller:
     """Build the controller registered as ``name`` with its ``controller.<param>`` settings."""
-    try:
-        spec = CONTROLLERS[name]
-    except KeyError:
-        raise UnknownNameError(f"controller: unknown name {name!r}; valid: {', '.join(CONTROLLERS)}") from None
+    spec = lookup(name)
     return spec.cls({**spec.preset, **(params or {})}, name=name)
 
 
-__all__ = ["CONTROLLERS", "Controller", "ControllerSpec", "make_controller"]
+__all__ = ["CONTROLLERS", "Controller", "ControllerSpec", "configure", "lookup", "make_controller"]

@@ -188,6 +188,13 @@ class UnicycleModel:
         jac = ca.Function("wheel_jacobian", [u], [ca.jacobian(self.unicycle_to_wheels(u), u)])
         return np.asarray(jac(np.zeros(NU)))
 
+    def within_wheel_limit(self, u: np.ndarray, limit: float) -> np.ndarray:
+        """(v, ω) with each wheel speed clipped to ±limit: a guard against solver tolerances."""
+        wheels = self.wheel_matrix @ np.asarray(u, dtype=float)
+        if np.all(np.abs(wheels) <= limit):
+            return np.asarray(u, dtype=float)
+        return np.linalg.solve(self.wheel_matrix, np.clip(wheels, -limit, limit))
+
     def wheel_speeds(self, v, omega) -> np.ndarray:
         """Wheel speeds (V_l, V_r) in m/s for arrays of v and ω; shape (N, 2)."""
         u = np.vstack([np.atleast_1d(v), np.atleast_1d(omega)]).astype(float)

@@ -16,6 +16,7 @@ from .base import Controller
 from .linear_mpc import LinearMpc
 from .linear_mpc_qp import QpLinearMpc
 from .nmpc import Nmpc
+from .rti import RealTimeIteration
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as a sparse OSQP QP with wheel-speed (and Δu) bounds"),
     "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT, sqpmethod or fatrop)",
                            problem_defaults=NMPC_DEFAULTS),
+    "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton, condensed)",
+                               problem_defaults=NMPC_DEFAULTS),
 }  # fmt: skip
 
 

@@ -152,8 +152,8 @@ class QpLinearMpc(LinearPredictive):
         with_du = math.isfinite(self.params.du_max_v) or math.isfinite(self.params.du_max_omega)
         layout = _Layout(Np, Nc, a_pattern, b_pattern, with_du)
         # |V_l|, |V_r| ≤ limit: rows of the Jacobian of the CasADi wheel map, constant in (v, ω).
-        wheel_matrix = UnicycleModel(problem.model.axle_length).wheel_matrix
-        self._wheel_matrix = wheel_matrix
+        self._model = UnicycleModel(problem.model.axle_length)
+        wheel_matrix = self._model.wheel_matrix
         layout.constant_block(layout.n_dyn, wheel_matrix, Nc + 1)
         if with_du:
             layout.difference_block(layout.n_dyn + layout.n_wheel)
@@ -211,14 +211,6 @@ class QpLinearMpc(LinearPredictive):
             log.warning("t=%.3f s: OSQP returned %r; stopping the robot", t, result.info.status)
             self._remember(np.zeros(NU))
             return Command.stop(Status.FALLBACK, elapsed)
-        u = self._within_wheel_limit(u)
+        u = self._model.within_wheel_limit(u, self.problem.limits.wheel_speed)
         self._remember(u)
         return Command(float(u[0]), float(u[1]), SolveInfo(status, int(result.info.iter), elapsed))
-
-    def _within_wheel_limit(self, u: np.ndarray) -> np.ndarray:
-        """Clip the wheel speeds to the limit: a guard against the solver's tolerance, never a law."""
-        wheels = self._wheel_matrix @ u
-        limit = self.problem.limits.wheel_speed
-        if np.all(np.abs(wheels) <= limit):
-            return u
-        return np.linalg.solve(self._wheel_matrix, np.clip(wheels, -limit, limit))

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..command import Command, SolveInfo, Status
 from ..errors import ProblemError
-from ..model import NU, NX
+from ..model import NU, NX, UnicycleModel
 from ..problem import Problem
 from ..references import Reference
 from .base import Controller
@@ -135,7 +135,17 @@ class PredictiveBase(Controller):
         self.ocp = TrackingOcp.build(problem, self.params.integrator, self.params.substeps,
                                      self.params.terminal_weight)
         self._u_prev = np.asarray(problem.u0, dtype=float)
+        self._model = UnicycleModel(problem.model.axle_length)
         self.plan: Plan | None = None
+
+    def accept(self, t: float, X: np.ndarray, U: np.ndarray, iterations: int, started: float,
+               solve_time: float | None = None) -> Command:
+        """Store a solved plan and command its first input (clipped to the wheel limit)."""
+        self.plan = Plan(t, X, U, self._h)
+        u = self._model.within_wheel_limit(U[0], self.problem.limits.wheel_speed)
+        self._u_prev = u.copy()
+        elapsed = time.perf_counter() - started if solve_time is None else solve_time
+        return Command(float(u[0]), float(u[1]), SolveInfo(Status.OK, iterations, elapsed))
 
     def preview(self, t: float, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
         """Reference poses at t + j·h (j = 0 … Np) and reference inputs (j = 0 … Np−1)."""
@@ -213,7 +223,4 @@ class Nmpc(PredictiveBase):
             return self.fallback(t, status, iterations, started)
         X, U = layout.split(w)
         self._lam_g = np.asarray(result["lam_g"]).ravel()
-        self.plan = Plan(t, X, U, self._h)
-        u = U[0]
-        self._u_prev = u.copy()
-        return Command(float(u[0]), float(u[1]), SolveInfo(Status.OK, iterations, time.perf_counter() - started))
+        return self.accept(t, X, U, iterations, started)

@@ -131,6 +131,7 @@ class TrackingOcp:
     residual: ca.SX  # stacked least-squares residuals
     equalities: ca.SX  # X_0 − x̂ and the shooting gaps
     wheels: ca.SX  # W U_i for i = 0 … Nc
+    wheel_matrix: np.ndarray  # W of (V_l, V_r) = W (v, ω)
     wheel_limit: float
     dynamics: ca.Function
 
@@ -170,7 +171,7 @@ class TrackingOcp:
         residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state))
         wheels = [ca.mtimes(ca.DM(W), w[layout.input_index(i)]) for i in range(Nc + 1)]
         p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev)
-        return cls(layout, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels),
+        return cls(layout, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels), W,
                    problem.limits.wheel_speed, F)
 
     def parameters(self, x_hat, reference_poses: np.ndarray, reference_inputs: np.ndarray, u_prev) -> np.ndarray:

@@ -1,0 +1,223 @@
+"""``nmpc-rti``: real-time iteration, one Gauss–Newton SQP step per sample.
+
+The OCP is the one of :mod:`.ocp`. Each sample is split in two (Diehl's
+real-time iteration):
+
+*Preparation* (before the next measurement, right after a command is sent):
+shift the last solution by one loop step, linearise the multiple-shooting
+dynamics and the residuals around it (A_j, B_j, gaps d_j, Jacobians of the
+residuals), condense the deviations onto the inputs,
+
+    δX = Γ δx₀ + Φ δU + c,    r ≈ a + M δx₀ + N δU,
+
+and factorise the Gauss–Newton Hessian H = NᵀN: it returns K₀ = H⁻¹Nᵀa and
+K_G = H⁻¹NᵀM, with H, g₀ = Nᵀa and G = NᵀM for the constrained case.
+
+*Feedback* (when x̂ arrives): δx₀ = x̂ − X̄₀, δU = −(K₀ + K_G δx₀): a matrix–
+vector product. Only if that violates a wheel bound does it solve the dense
+QP min ½ δUᵀHδU + (g₀ + G δx₀)ᵀ δU s.t. the bounds with DAQP.
+
+Both phases are single CasADi functions, so :mod:`nmpc_khepera.codegen` can
+compile them to C; ``controller.compiled=true`` loads the compiled library.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..command import Command, Status
+from ..fastcall import FastFunction
+from ..model import NU, NX
+from ..problem import Problem
+from ..references import Reference
+from .nmpc import NmpcParams, PredictiveBase
+from .ocp import TrackingOcp
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RtiParams(NmpcParams):
+    """Settings of ``nmpc-rti``: the NMPC's, plus ``compiled`` (load the C library of ``codegen``)."""
+
+    compiled: bool = False
+
+
+def _stage_residuals(ocp: TrackingOcp):
+    """The residual as a function of (w, p): used for its Jacobians."""
+    return ca.Function("residual", [ocp.w, ocp.p], [ocp.residual])
+
+
+def _bounded_step(H, g, W, lower, upper, du_free, limit, violated):
+    """δU: the unconstrained step, or (only when it violates a bound) the QP's; and a success flag."""
+    n_u = H.shape[0]
+    h, q = ca.MX.sym("H", n_u, n_u), ca.MX.sym("g", n_u)
+    lo, hi, guess = ca.MX.sym("lower", n_u), ca.MX.sym("upper", n_u), ca.MX.sym("du_free", n_u)
+    # DAQP (dual active set): qrqp returned "success" with bounds violated on these ill-conditioned QPs.
+    qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W.sparsity()}, {"error_on_fail": False})
+    du = qp(h=h, g=q, a=W, lba=lo, uba=hi, x0=guess)["x"]
+    total = ca.sum1(du)
+    finite = ca.logic_and(total == total, ca.fabs(total) < np.inf)
+    excess = ca.mmax(ca.fmax(ca.mtimes(W, du) - hi, lo - ca.mtimes(W, du)))
+    ok = ca.logic_and(finite, excess <= 1e-6 * limit)
+    with_qp = ca.Function("with_qp", [h, q, lo, hi, guess], [du, ok])
+    without_qp = ca.Function("without_qp", [h, q, lo, hi, guess], [guess, ca.MX(1)])
+    select = ca.Function.if_else("rti_step_select", with_qp, without_qp)
+    return select(violated, H, g, lower, upper, du_free)
+
+
+def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, int]:
+    """Generate the preparation and feedback functions of the OCP.
+
+    Returns
+    -------
+    prepare : casadi.Function
+        ``prepare(w̄, p) -> data`` (w̄: the shifted guess; p: parameters with
+        x̂ ignored), data packed in one vector.
+    feedback : casadi.Function
+        ``feedback(data, w̄, x̂) -> (w, used_qp, qp_ok)``.
+    n_data : int
+        Length of the packed data vector.
+    """
+    layout = ocp.layout
+    Np, Nc = layout.Np, layout.Nc
+    n_u = NU * (Nc + 1)
+    n_x = NX * (Np + 1)
+    w_bar = ca.SX.sym("w_bar", layout.n_w)
+    p = ca.SX.sym("p", ocp.n_p)
+    X = [w_bar[layout.state_index(j)] for j in range(Np + 1)]
+    U_dec = [w_bar[layout.input_index(i)] for i in range(Nc + 1)]
+    # Condensing: δx_j = Γ_j δx₀ + Φ_j δU + c_j along the shooting nodes.
+    Gamma, Phi, c = [ca.DM.eye(NX)], [ca.DM.zeros(NX, n_u)], [ca.DM.zeros(NX)]
+    for j in range(Np):
+        i = min(j, Nc)
+        x_next = ocp.dynamics(X[j], U_dec[i])
+        A, B = ca.jacobian(x_next, X[j]), ca.jacobian(x_next, U_dec[i])
+        select = ca.DM.zeros(NU, n_u)
+        select[:, NU * i : NU * (i + 1)] = ca.DM.eye(NU)
+        Gamma.append(ca.mtimes(A, Gamma[-1]))
+        Phi.append(ca.mtimes(A, Phi[-1]) + ca.mtimes(B, select))
+        c.append(ca.mtimes(A, c[-1]) + x_next - X[j + 1])
+    # Residual linearisation in (δX, δU), then substitute the condensed δX.
+    residual = _stage_residuals(ocp)(w_bar, p)
+    J = ca.jacobian(residual, w_bar)
+    state_cols = np.concatenate([np.arange(layout.state_index(j).start, layout.state_index(j).stop)
+                                 for j in range(Np + 1)])
+    input_cols = np.concatenate([np.arange(layout.input_index(i).start, layout.input_index(i).stop)
+                                 for i in range(Nc + 1)])
+    J_x, J_u = J[:, state_cols.tolist()], J[:, input_cols.tolist()]
+    Gamma_all, Phi_all, c_all = ca.vertcat(*Gamma), ca.vertcat(*Phi), ca.vertcat(*c)
+    a = residual + ca.mtimes(J_x, c_all)
+    M = ca.mtimes(J_x, Gamma_all)
+    N = ca.mtimes(J_x, Phi_all) + J_u
+    H = ca.mtimes(N.T, N)
+    g0 = ca.mtimes(N.T, a)
+    G = ca.mtimes(N.T, M)
+    W = np.kron(np.eye(Nc + 1), ocp.wheel_matrix)
+    wheels_bar = ca.mtimes(ca.DM(W), ca.vertcat(*U_dec))
+    condense = ca.Function("rti_condense", [w_bar, p], [H, g0, G, Gamma_all, Phi_all, c_all, wheels_bar])
+
+    # Preparation in MX: the SX condensing, then one LDLᵀ factorisation for both right-hand sides.
+    w_mx, p_mx = ca.MX.sym("w_bar", layout.n_w), ca.MX.sym("p", ocp.n_p)
+    H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = condense(w_mx, p_mx)
+    K = ca.solve(H_, ca.horzcat(g0_, G_), "ldl")
+    packed = [ca.vec(K), ca.vec(H_), g0_, ca.vec(G_), ca.vec(Gamma_), ca.vec(Phi_), c_, wheels_]
+    sizes = [n_u * (1 + NX), n_u * n_u, n_u, n_u * NX, n_x * NX, n_x * n_u, n_x, n_u]
+    prepare = ca.Function("rti_prepare", [w_mx, p_mx], [ca.densify(ca.vertcat(*packed))], ["w_bar", "p"],
+                          ["data"])
+    n_data = int(sum(sizes))
+
+    # Feedback in MX: unpack, unconstrained step, QP only when a bound is violated.
+    data = ca.MX.sym("data", n_data)
+    w_in, x_hat = ca.MX.sym("w_bar", layout.n_w), ca.MX.sym("x_hat", NX)
+    parts, offset = [], 0
+    for size in sizes:
+        parts.append(data[offset : offset + size])
+        offset += size
+    K_, H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = parts
+    K_ = ca.reshape(K_, n_u, 1 + NX)
+    H_, G_ = ca.reshape(H_, n_u, n_u), ca.reshape(G_, n_u, NX)
+    Gamma_, Phi_ = ca.reshape(Gamma_, n_x, NX), ca.reshape(Phi_, n_x, n_u)
+    dx0 = x_hat - w_in[layout.state_index(0)]
+    du_free = -(K_[:, 0] + ca.mtimes(K_[:, 1:], dx0))
+    limit = ocp.wheel_limit
+    W_dm = ca.DM(W)
+    lower, upper = -limit - wheels_, limit - wheels_
+    wheels_free = ca.mtimes(W_dm, du_free)
+    violated = ca.mmax(ca.fmax(wheels_free - upper, lower - wheels_free)) > 0
+    du = _bounded_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit, violated)
+    du, qp_ok = du[0], du[1]
+    dX = ca.mtimes(Gamma_, dx0) + ca.mtimes(Phi_, du) + c_
+    w_new = ca.MX.zeros(layout.n_w)
+    for j in range(Np + 1):
+        index = layout.state_index(j)
+        w_new[index] = w_in[index] + dX[NX * j : NX * (j + 1)]
+    for i in range(Nc + 1):
+        index = layout.input_index(i)
+        w_new[index] = w_in[index] + du[NU * i : NU * (i + 1)]
+    feedback = ca.Function("rti_feedback", [data, w_in, x_hat],
+                           [ca.densify(w_new), ca.densify(violated), ca.densify(qp_ok)],
+                           ["data", "w_bar", "x_hat"], ["w", "used_qp", "qp_ok"])
+    return prepare, feedback, n_data
+
+
+class RealTimeIteration(PredictiveBase):
+    """Gauss–Newton real-time iteration on the NMPC's OCP."""
+
+    name = "nmpc-rti"
+    summary = "nonlinear MPC by real-time iteration (one Gauss–Newton step per sample)"
+    Params = RtiParams
+
+    def reset(self, problem: Problem) -> None:
+        super().reset(problem)
+        if self.params.compiled:
+            from ..codegen import load_rti
+
+            prepare, feedback = load_rti(problem, self.params)
+        else:
+            prepare, feedback, _ = rti_functions(self.ocp)
+        self._prepare, self._feedback = FastFunction(prepare), FastFunction(feedback)
+        self._data: np.ndarray | None = None
+        self._w_bar: np.ndarray | None = None
+        self._t_prepared: float | None = None
+        self.preparation_time_s = 0.0
+
+    def _prepare_for(self, t: float, x_guess: np.ndarray, reference: Reference) -> None:
+        """Preparation phase for the sample at time t."""
+        started = time.perf_counter()
+        poses, inputs = self.preview(t, reference)
+        X, U = self.initial_guess(t, x_guess, poses, inputs)
+        self._w_bar = self.ocp.layout.join(X, U)
+        p = self.ocp.parameters(x_guess, poses, inputs, self._u_prev)
+        self._data = self._prepare(self._w_bar, p)[0].copy()
+        self._t_prepared = t
+        self.preparation_time_s = time.perf_counter() - started
+
+    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
+        x_hat = np.asarray(x_hat, dtype=float)
+        if not np.all(np.isfinite(x_hat)):
+            log.warning("t=%.3f s: non-finite measurement %s", t, x_hat)
+            return self.fallback(t, Status.FALLBACK, 0, time.perf_counter())
+        if self._t_prepared is None or abs(self._t_prepared - t) > 1e-12:
+            # First sample (or a missed preparation): prepare around the measurement itself.
+            self._prepare_for(t, x_hat, reference)
+        started = time.perf_counter()
+        w, used_qp, qp_ok = self._feedback(self._data, self._w_bar, x_hat)
+        feedback_time = time.perf_counter() - started
+        w = w.copy()
+        if (used_qp[0] and not qp_ok[0]) or not np.all(np.isfinite(w)):
+            command = self.fallback(t, Status.FALLBACK, 1, started)
+        else:
+            X, U = self.ocp.layout.split(w)
+            X[0] = x_hat
+            command = self.accept(t, X, U, 1, started, feedback_time)
+        # Preparation for the next sample, predicted from the plan (the measurement is not known yet).
+        t_next = t + self.problem.dt
+        x_guess = self.plan.shifted(t_next)[0][0] if self.plan is not None else x_hat
+        self._prepare_for(t_next, x_guess, reference)
+        return command

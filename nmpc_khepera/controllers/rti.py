@@ -14,8 +14,9 @@ and factorise the Gauss–Newton Hessian H = NᵀN: it returns K₀ = H⁻¹Nᵀ
 K_G = H⁻¹NᵀM, with H, g₀ = Nᵀa and G = NᵀM for the constrained case.
 
 *Feedback* (when x̂ arrives): δx₀ = x̂ − X̄₀, δU = −(K₀ + K_G δx₀): a matrix–
-vector product. Only if that violates a wheel bound does it solve the dense
-QP min ½ δUᵀHδU + (g₀ + G δx₀)ᵀ δU s.t. the bounds with DAQP.
+vector product (``rti_feedback``). Only if that violates a wheel bound is the
+dense QP min ½ δUᵀHδU + (g₀ + G δx₀)ᵀ δU s.t. the bounds solved with DAQP
+(``rti_feedback_qp``).
 
 Both phases are single CasADi functions, so :mod:`nmpc_khepera.codegen` can
 compile them to C; ``controller.compiled=true`` loads the compiled library.
@@ -53,25 +54,19 @@ def _stage_residuals(ocp: TrackingOcp):
     return ca.Function("residual", [ocp.w, ocp.p], [ocp.residual])
 
 
-def _bounded_step(H, g, W, lower, upper, du_free, limit, violated):
-    """δU: the unconstrained step, or (only when it violates a bound) the QP's; and a success flag."""
+def _qp_step(H, g, W, lower, upper, du_free, limit):
+    """The QP's δU and a success flag (finite, and within the bounds to 1e-6·limit)."""
     n_u = H.shape[0]
-    h, q = ca.MX.sym("H", n_u, n_u), ca.MX.sym("g", n_u)
-    lo, hi, guess = ca.MX.sym("lower", n_u), ca.MX.sym("upper", n_u), ca.MX.sym("du_free", n_u)
     # DAQP (dual active set): qrqp returned "success" with bounds violated on these ill-conditioned QPs.
     qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W.sparsity()}, {"error_on_fail": False})
-    du = qp(h=h, g=q, a=W, lba=lo, uba=hi, x0=guess)["x"]
+    du = qp(h=H, g=g, a=W, lba=lower, uba=upper, x0=du_free)["x"]
     total = ca.sum1(du)
     finite = ca.logic_and(total == total, ca.fabs(total) < np.inf)
-    excess = ca.mmax(ca.fmax(ca.mtimes(W, du) - hi, lo - ca.mtimes(W, du)))
-    ok = ca.logic_and(finite, excess <= 1e-6 * limit)
-    with_qp = ca.Function("with_qp", [h, q, lo, hi, guess], [du, ok])
-    without_qp = ca.Function("without_qp", [h, q, lo, hi, guess], [guess, ca.MX(1)])
-    select = ca.Function.if_else("rti_step_select", with_qp, without_qp)
-    return select(violated, H, g, lower, upper, du_free)
+    excess = ca.mmax(ca.fmax(ca.mtimes(W, du) - upper, lower - ca.mtimes(W, du)))
+    return du, ca.logic_and(finite, excess <= 1e-6 * limit)
 
 
-def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, int]:
+def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Function, int]:
     """Generate the preparation and feedback functions of the OCP.
 
     Returns
@@ -80,7 +75,10 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, int]:
         ``prepare(w̄, p) -> data`` (w̄: the shifted guess; p: parameters with
         x̂ ignored), data packed in one vector.
     feedback : casadi.Function
-        ``feedback(data, w̄, x̂) -> (w, used_qp, qp_ok)``.
+        ``feedback(data, w̄, x̂) -> (w, violated)``: the unconstrained step, and
+        whether it violates a wheel bound.
+    feedback_qp : casadi.Function
+        ``feedback_qp(data, w̄, x̂) -> (w, ok)``: the step from the bounded QP.
     n_data : int
         Length of the packed data vector.
     """
@@ -150,20 +148,25 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, int]:
     lower, upper = -limit - wheels_, limit - wheels_
     wheels_free = ca.mtimes(W_dm, du_free)
     violated = ca.mmax(ca.fmax(wheels_free - upper, lower - wheels_free)) > 0
-    du = _bounded_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit, violated)
-    du, qp_ok = du[0], du[1]
-    dX = ca.mtimes(Gamma_, dx0) + ca.mtimes(Phi_, du) + c_
-    w_new = ca.MX.zeros(layout.n_w)
-    for j in range(Np + 1):
-        index = layout.state_index(j)
-        w_new[index] = w_in[index] + dX[NX * j : NX * (j + 1)]
-    for i in range(Nc + 1):
-        index = layout.input_index(i)
-        w_new[index] = w_in[index] + du[NU * i : NU * (i + 1)]
-    feedback = ca.Function("rti_feedback", [data, w_in, x_hat],
-                           [ca.densify(w_new), ca.densify(violated), ca.densify(qp_ok)],
-                           ["data", "w_bar", "x_hat"], ["w", "used_qp", "qp_ok"])
-    return prepare, feedback, n_data
+    du_qp, qp_ok = _qp_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit)
+
+    def updated(du):
+        dX = ca.mtimes(Gamma_, dx0) + ca.mtimes(Phi_, du) + c_
+        parts = []
+        for j in range(Np + 1):
+            index = layout.state_index(j)
+            parts.append(w_in[index] + dX[NX * j : NX * (j + 1)])
+            if j <= Nc:
+                index = layout.input_index(j)
+                parts.append(w_in[index] + du[NU * j : NU * (j + 1)])
+        return ca.densify(ca.vertcat(*parts))  # the layout's order: X_0, U_0, X_1, U_1, …
+
+    inputs, names = [data, w_in, x_hat], ["data", "w_bar", "x_hat"]
+    feedback = ca.Function("rti_feedback", inputs, [updated(du_free), ca.densify(violated)], names,
+                           ["w", "violated"])
+    feedback_qp = ca.Function("rti_feedback_qp", inputs, [updated(du_qp), ca.densify(qp_ok)], names, ["w", "ok"])
+    return prepare, feedback, feedback_qp, n_data
+
 
 
 class RealTimeIteration(PredictiveBase):
@@ -178,10 +181,11 @@ class RealTimeIteration(PredictiveBase):
         if self.params.compiled:
             from ..codegen import load_rti
 
-            prepare, feedback = load_rti(problem, self.params)
+            prepare, feedback, feedback_qp = load_rti(problem, self.params)
         else:
-            prepare, feedback, _ = rti_functions(self.ocp)
+            prepare, feedback, feedback_qp, _ = rti_functions(self.ocp)
         self._prepare, self._feedback = FastFunction(prepare), FastFunction(feedback)
+        self._feedback_qp = FastFunction(feedback_qp)
         self._data: np.ndarray | None = None
         self._w_bar: np.ndarray | None = None
         self._t_prepared: float | None = None
@@ -207,10 +211,14 @@ class RealTimeIteration(PredictiveBase):
             # First sample (or a missed preparation): prepare around the measurement itself.
             self._prepare_for(t, x_hat, reference)
         started = time.perf_counter()
-        w, used_qp, qp_ok = self._feedback(self._data, self._w_bar, x_hat)
+        w, violated = self._feedback(self._data, self._w_bar, x_hat)
+        ok = True
+        if violated[0]:
+            w, qp_ok = self._feedback_qp(self._data, self._w_bar, x_hat)
+            ok = bool(qp_ok[0])
         feedback_time = time.perf_counter() - started
         w = w.copy()
-        if (used_qp[0] and not qp_ok[0]) or not np.all(np.isfinite(w)):
+        if not ok or not np.all(np.isfinite(w)):
             command = self.fallback(t, Status.FALLBACK, 1, started)
         else:
             X, U = self.ocp.layout.split(w)

@@ -92,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                        default=[], help="extra folder of experiment files (repeatable)")
     sweep.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[])
 
+    codegen = commands.add_parser("codegen", help="generate and compile C solvers (nmpc-rti, nmpc, lmpc-qp)")
+    _add_problem_options(codegen)
+    codegen.add_argument("--controller", required=True, metavar="NAME", help="nmpc-rti, nmpc or lmpc-qp")
+
     demo = commands.add_parser("demo", help="the main job: every controller on the thesis scenarios")
     demo.add_argument("--out", metavar="DIR", type=Path, default=Path("out"), help="output directory (default out)")
     return parser
@@ -184,6 +188,26 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_codegen(args: argparse.Namespace) -> int:
+    from . import codegen
+
+    generators = {"nmpc-rti": codegen.generate_rti_package, "nmpc": codegen.generate_sqp_package,
+                  "lmpc-qp": codegen.generate_osqp_package}
+    if args.controller not in generators:
+        raise ProblemError(f"--controller: codegen supports {', '.join(generators)}, got {args.controller!r}")
+    problem = _build_problem(args, args.controller)
+    controller = make_controller(args.controller, problem.controller)
+    codegen.find_compiler()
+    out = args.out or Path("out") / f"codegen-{problem.name}-{args.controller}"
+    with atomic_directory(out) as scratch:
+        subject = controller if args.controller == "lmpc-qp" else controller.params
+        files = generators[args.controller](problem, subject, scratch)
+    for path in files:
+        print(out / path.relative_to(scratch))
+    print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -196,6 +220,7 @@ _COMMANDS = {
     "simulate": _cmd_simulate,
     "compare": _cmd_compare,
     "sweep": _cmd_sweep,
+    "codegen": _cmd_codegen,
     "demo": _cmd_demo,
 }
 

@@ -383,7 +383,7 @@ def sqp_solver(problem: Problem, params) -> ca.Function:
     from .controllers.nmpc import NlpSolver, _solver_options
 
     ocp = _rti_ocp(problem, params)
-    nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ca.vertcat(ocp.equalities, ocp.wheels)}
+    nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ocp.constraints}
     plugin, options = _solver_options(NlpSolver.SQP_QRQP, dict(problem.solver))
     return ca.nlpsol("nmpc_sqp", plugin, nlp, options)
 

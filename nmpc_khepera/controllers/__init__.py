@@ -65,7 +65,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
         {"form": "increment", "correction": "disturbance"},
     ),
     "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as a sparse OSQP QP with wheel-speed (and Δu) bounds"),
-    "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT, sqpmethod or fatrop)",
+    "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT or sqpmethod with qrqp / OSQP)",
                            problem_defaults=NMPC_DEFAULTS),
     "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton, condensed)",
                                problem_defaults=NMPC_DEFAULTS),

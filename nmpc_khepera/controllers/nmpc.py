@@ -6,8 +6,10 @@ sample with a CasADi NLP solver (``controller.solver``):
 * ``ipopt``: the interior-point reference;
 * ``sqp-qrqp``: CasADi's ``sqpmethod`` with its active-set ``qrqp`` QP solver
   (structure-agnostic, but code-generatable to self-contained C);
-* ``sqp-osqp``: ``sqpmethod`` with OSQP;
-* ``fatrop``: the structure-exploiting interior-point solver for OCPs.
+* ``sqp-osqp``: ``sqpmethod`` with OSQP.
+
+(fatrop's automatic structure detection rejected this OCP's constraint
+layout in CasADi 3.8, so it is not offered.)
 
 ``solver.<option>`` settings pass through to the solver (``solver.max_iter``,
 ``solver.ipopt.tol``, …).
@@ -47,7 +49,6 @@ class NlpSolver(enum.Enum):
     IPOPT = "ipopt"
     SQP_QRQP = "sqp-qrqp"
     SQP_OSQP = "sqp-osqp"
-    FATROP = "fatrop"
 
 
 @dataclass(frozen=True)
@@ -63,7 +64,7 @@ class NmpcParams:
     terminal_weight : float
         Factor on the state residual at the end of the horizon.
     solver : NlpSolver
-        For ``nmpc``: ``ipopt``, ``sqp-qrqp``, ``sqp-osqp`` or ``fatrop``.
+        For ``nmpc``: ``ipopt``, ``sqp-qrqp`` or ``sqp-osqp``.
     """
 
     integrator: Integrator = Integrator.RK4
@@ -84,10 +85,6 @@ def _solver_options(kind: NlpSolver, user: dict) -> tuple[str, dict]:
         base = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 200,
                 "ipopt.tol": 1e-10, "error_on_fail": False}
         plugin = "ipopt"
-    elif kind is NlpSolver.FATROP:
-        base = {"structure_detection": "auto", "expand": True, "print_time": False, "error_on_fail": False,
-                "fatrop.print_level": 0, "fatrop.tol": 1e-10}
-        plugin = "fatrop"
     else:
         qpsol = "qrqp" if kind is NlpSolver.SQP_QRQP else "osqp"
         qp_options = quiet_qp if qpsol == "qrqp" else {"osqp.verbose": False, "error_on_fail": False,
@@ -188,17 +185,14 @@ class Nmpc(PredictiveBase):
     def reset(self, problem: Problem) -> None:
         super().reset(problem)
         ocp = self.ocp
-        nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ca.vertcat(ocp.equalities, ocp.wheels)}
+        nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ocp.constraints}
         plugin, options = _solver_options(self.params.solver, dict(problem.solver))
         try:
             self._solver = ca.nlpsol("nmpc", plugin, nlp, options)
         except RuntimeError as exc:
             first = str(exc).strip().splitlines()[-1]
             raise ProblemError(f"solver: {plugin} rejected the options {problem.solver}: {first}") from exc
-        n_eq, n_wheel = ocp.equalities.shape[0], ocp.wheels.shape[0]
-        limit = ocp.wheel_limit
-        self._lbg = np.concatenate([np.zeros(n_eq), np.full(n_wheel, -limit)])
-        self._ubg = np.concatenate([np.zeros(n_eq), np.full(n_wheel, limit)])
+        self._lbg, self._ubg = ocp.bounds
         self._lam_g = None
 
     def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:

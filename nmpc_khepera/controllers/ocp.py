@@ -134,6 +134,14 @@ class TrackingOcp:
     wheel_matrix: np.ndarray  # W of (V_l, V_r) = W (v, ω)
     wheel_limit: float
     dynamics: ca.Function
+    constraints: ca.SX  # all of g, stage by stage: X_0 − x̂, then (W U_j, gap_j) for each stage
+    is_equality: np.ndarray  # which rows of ``constraints`` are equalities
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lbg, ubg) of ``constraints``: zero for the equalities, ±wheel_limit for the wheels."""
+        lower = np.where(self.is_equality, 0.0, -self.wheel_limit)
+        return lower, -lower
 
     @property
     def n_p(self) -> int:
@@ -159,20 +167,26 @@ class TrackingOcp:
         u_prev = ca.SX.sym("u_prev", NU)
         X = [w[layout.state_index(j)] for j in range(Np + 1)]
         U = [w[layout.input_index(j)] for j in range(Np)]
-        residuals, equalities = [], [X[0] - x_hat]
+        residuals, equalities, wheels = [], [X[0] - x_hat], []
+        constraints, kinds = [X[0] - x_hat], [True] * NX
         previous = u_prev
         for j in range(Np):
             residuals.append(state_residual(X[j], refs[:, j], weights.state))
             residuals.append(weights.inputs * (U[j] - u_refs[:, j]))
-            if j <= Nc and np.any(weights.increments):
-                residuals.append(weights.increments * (U[j] - previous))
-                previous = U[j]
+            if j <= Nc:
+                if np.any(weights.increments):
+                    residuals.append(weights.increments * (U[j] - previous))
+                    previous = U[j]
+                wheels.append(ca.mtimes(ca.DM(W), U[j]))
+                constraints.append(wheels[-1])
+                kinds += [False] * NU
             equalities.append(F(X[j], U[j]) - X[j + 1])
+            constraints.append(equalities[-1])
+            kinds += [True] * NX
         residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state))
-        wheels = [ca.mtimes(ca.DM(W), w[layout.input_index(i)]) for i in range(Nc + 1)]
         p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev)
         return cls(layout, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels), W,
-                   problem.limits.wheel_speed, F)
+                   problem.limits.wheel_speed, F, ca.vertcat(*constraints), np.array(kinds))
 
     def parameters(self, x_hat, reference_poses: np.ndarray, reference_inputs: np.ndarray, u_prev) -> np.ndarray:
         """Numeric p from the pose, reference poses (Np+1, 3), reference inputs (Np, 2) and u(k−1)."""

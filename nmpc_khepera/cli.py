@@ -7,22 +7,27 @@ no traceback and no output directory.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
-import logging
+import signal
 import sys
-import time
-from pathlib import Path
-from typing import Sequence
 
-from . import __version__
-from .controllers import CONTROLLERS, configure, make_controller
-from .errors import NmpcKheperaError, ProblemError
-from .loop import run
-from .output import atomic_directory, markdown_table, run_metrics, write_run
-from .plotting import plot_all
-from .problem import PlantKind, Problem, describe, list_problems, load_problem, parse_vector
+# Ctrl-C while the numeric libraries are still importing: leave quietly (main() restores the default).
+signal.signal(signal.SIGINT, lambda *_: sys.exit(130))
+
+import argparse  # noqa: E402
+import dataclasses
+import json  # noqa: E402
+import logging  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Sequence  # noqa: E402
+
+from . import __version__  # noqa: E402
+from .controllers import CONTROLLERS, checked_controller, configure, lookup, make_controller  # noqa: E402
+from .errors import NmpcKheperaError, ProblemError  # noqa: E402
+from .loop import run  # noqa: E402
+from .output import atomic_directory, check_output, markdown_table, run_metrics, write_run  # noqa: E402
+from .plotting import plot_all  # noqa: E402
+from .problem import PlantKind, Problem, describe, list_problems, load_problem, parse_vector  # noqa: E402
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -60,6 +65,12 @@ def _add_problem_options(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
     parser.add_argument("--out", metavar="DIR", type=Path, help="output directory")
+    _add_problem_dirs(parser)
+    parser.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                        help="log warnings and details to stderr")
+
+
+def _add_problem_dirs(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[],
                         help="extra folder of problem files (repeatable)")
 
@@ -73,7 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     listing = commands.add_parser("problems", help="list problems, or show one problem's settings")
     listing.add_argument("--show", metavar="NAME", help="print every settable key of NAME with its value")
-    listing.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[])
+    listing.add_argument("--controller", metavar="NAME",
+                         help="with --show: the problem as NAME runs it, and NAME's controller.<param> keys")
+    _add_problem_dirs(listing)
 
     simulate = commands.add_parser("simulate", help="simulate one controller on a problem")
     _add_problem_options(simulate)
@@ -85,12 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--controllers", required=True, metavar="A,B,...", help=f"from: {', '.join(CONTROLLERS)}")
 
     sweep = commands.add_parser("sweep", help="run an experiment's grid of runs in parallel processes")
-    sweep.add_argument("experiment", metavar="EXPERIMENT", help="experiment name (experiments/NAME.py) or path")
+    from .sweep import EXPERIMENTS
+
+    sweep.add_argument("experiment", metavar="EXPERIMENT",
+                       help=f"experiment name ({', '.join(EXPERIMENTS.files())}) or path to a .py file")
     sweep.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     sweep.add_argument("--out", metavar="DIR", type=Path, help="output directory (default out/sweep-EXPERIMENT)")
     sweep.add_argument("--experiments", dest="experiment_dirs", metavar="DIR", type=Path, action="append",
                        default=[], help="extra folder of experiment files (repeatable)")
-    sweep.add_argument("--problems", dest="problem_dirs", metavar="DIR", type=Path, action="append", default=[])
+    _add_problem_dirs(sweep)
 
     codegen = commands.add_parser("codegen", help="generate and compile C solvers (nmpc-rti, nmpc, lmpc-qp)")
     _add_problem_options(codegen)
@@ -112,17 +128,27 @@ def _build_problem(args: argparse.Namespace, controller: str) -> Problem:
 
 
 def _controller_names(text: str) -> list[str]:
-    names = [name.strip() for name in text.split(",") if name.strip()]
-    if not names:
-        raise ProblemError(f"--controllers: expected a comma-separated list from: {', '.join(CONTROLLERS)}")
+    names = [name.strip() for name in text.split(",")]
+    if not all(names):
+        raise ProblemError(f"--controllers: expected a comma-separated list from: {', '.join(CONTROLLERS)}, "
+                           f"got {text!r}")
     for name in names:
-        make_controller(name)  # raises with the valid names
+        lookup(name)  # raises with the valid names
+        if names.count(name) > 1:
+            raise ProblemError(f"--controllers: {name!r} is listed twice")
     return names
 
 
 def _simulate_one(problem: Problem, name: str, seed: int) -> tuple:
+    from .sweep import ProgressBar
+
     started = time.perf_counter()
-    trajectory, _ = run(problem, name, seed)
+    # A bar on a terminal, and in logs only for long runs; about a hundred updates per run.
+    show = sys.stderr.isatty() or problem.steps >= 20000
+    bar = ProgressBar(problem.steps, f"{problem.name} / {name}") if show else None
+    stride = max(problem.steps // 100, 1)
+    progress = (lambda k, n: bar.update(k) if k % stride == 0 or k == n else None) if bar else None
+    trajectory, _ = run(problem, name, seed, progress)
     metrics = run_metrics(problem, name, trajectory)
     print(f"{problem.name} / {name}: {problem.steps} steps in {time.perf_counter() - started:.2f} s", file=sys.stderr)
     return trajectory, metrics
@@ -131,9 +157,18 @@ def _simulate_one(problem: Problem, name: str, seed: int) -> tuple:
 def _cmd_problems(args: argparse.Namespace) -> int:
     if args.show:
         problem = load_problem(args.show, args.problem_dirs)
+        rows = []
+        if args.controller:
+            problem = configure(problem, args.controller)
+            controller = make_controller(args.controller, problem.controller)
+            rows = [(f"controller.{f.name}", getattr(controller.params, f.name))
+                    for f in dataclasses.fields(controller.params)]
         print(f"# {problem.name}: {problem.description}")
         for key, value in describe(problem):
             print(f"{key} = {value}")
+        for key, value in rows:
+            print(f"{key} = {getattr(value, 'value', value)}")
+        print("# solver.<option> = VALUE passes an option to the controller's solver")
         return 0
     problems = list_problems(args.problem_dirs)
     width = max(len(p.name) for p in problems)
@@ -144,8 +179,9 @@ def _cmd_problems(args: argparse.Namespace) -> int:
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     problem = _build_problem(args, args.controller)
-    make_controller(args.controller, problem.controller)  # every check before anything is written
+    checked_controller(problem, args.controller)  # every check before anything is written
     out = args.out or Path("out") / f"{problem.name}-{args.controller}"
+    check_output(out)
     trajectory, metrics = _simulate_one(problem, args.controller, args.seed)
     metrics["seed"] = args.seed
     with atomic_directory(out) as scratch:
@@ -162,16 +198,18 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     names = _controller_names(args.controllers)
     problems = {name: _build_problem(args, name) for name in names}
     for name, problem in problems.items():
-        make_controller(name, problem.controller)
+        checked_controller(problem, name)
     problem = problems[names[0]]
     out = args.out or Path("out") / f"{problem.name}-compare"
+    check_output(out)
     results = [(name, *_simulate_one(problems[name], name, args.seed)) for name in names]
     table = markdown_table([(name, metrics) for name, _, metrics in results])
     with atomic_directory(out) as scratch:
         for name, trajectory, metrics in results:
             trajectory.write_csv(scratch / f"trajectory-{name}.csv")
             (scratch / f"metrics-{name}.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        plot_all([(name, trajectory) for name, trajectory, _ in results], scratch, f"{problem.name}: comparison")
+        plot_all([(name, trajectory) for name, trajectory, _ in results], scratch, f"{problem.name}: comparison",
+                 wheel_limit=problem.limits.wheel_speed)
         (scratch / "comparison.md").write_text(f"# {problem.name}: {problem.description}\n\n{table}")
     print(table, end="")
     print(f"wrote {out}/", file=sys.stderr)
@@ -183,6 +221,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     experiment = EXPERIMENTS.load(args.experiment, args.experiment_dirs)
     out = args.out or Path("out") / f"sweep-{experiment.name}"
+    check_output(out)
     sweep(experiment, out, args.workers, args.problem_dirs)
     print(f"wrote {out}/", file=sys.stderr)
     return 0
@@ -199,6 +238,7 @@ def _cmd_codegen(args: argparse.Namespace) -> int:
     controller = make_controller(args.controller, problem.controller)
     codegen.find_compiler()
     out = args.out or Path("out") / f"codegen-{problem.name}-{args.controller}"
+    check_output(out)
     with atomic_directory(out) as scratch:
         subject = controller if args.controller == "lmpc-qp" else controller.params
         files = generators[args.controller](problem, subject, scratch)
@@ -227,6 +267,7 @@ _COMMANDS = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``nmpc-khepera``; returns the exit code."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     argv = _join_vector_options(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s: %(message)s")

@@ -30,11 +30,14 @@ def tracking_errors(trajectory: Trajectory) -> dict[str, np.ndarray]:
     }
 
 
-def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float) -> dict:
+def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
+                    wheel_limit: float = float("inf")) -> dict:
     """The ``metrics.json`` object of a run.
 
     "Tail" is the second half of the run (t ≥ t_N / 2). Solve-time statistics
     cover the samples where the controller ran (not the final stop).
+    ``wheel_limit_exceeded_steps`` counts commands with a wheel faster than
+    ``wheel_limit`` (beyond a relative 1e-9).
     """
     errors = tracking_errors(trajectory)
     position = errors["position"]
@@ -58,4 +61,7 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         "solve_time_p99_s": float(np.percentile(solve_times, 99)),
         "solve_time_max_s": float(np.max(solve_times)),
         "status_counts": {str(s): int(c) for s, c in zip(statuses, counts)},
+        "wheel_speed_limit_m_s": float(wheel_limit),
+        "wheel_limit_exceeded_steps": int(np.sum(
+            np.maximum(np.abs(trajectory.v_left), np.abs(trajectory.v_right)) > wheel_limit * (1 + 1e-9))),
     }

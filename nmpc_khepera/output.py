@@ -10,10 +10,29 @@ import tempfile
 from pathlib import Path
 from typing import Iterator, Sequence
 
+from .errors import ProblemError
 from .metrics import compute_metrics
 from .plotting import plot_all
 from .problem import Problem
 from .trajectory import Trajectory
+
+
+def check_output(target: Path) -> None:
+    """Fail early, in one line, when ``target`` cannot become an output directory."""
+    target = Path(target)
+    if target.exists() and not target.is_dir():
+        raise ProblemError(f"--out: {target} exists and is not a directory")
+    ancestor = target.parent.resolve()
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ProblemError(f"--out: cannot create {target}: {ancestor} is not a writable directory")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 @contextlib.contextmanager
@@ -31,6 +50,7 @@ def atomic_directory(target: Path) -> Iterator[Path]:
             created.append(folder)
     parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    os.chmod(scratch, 0o777 & ~_umask())  # mkdtemp makes it private; results are for everyone
     try:
         yield scratch
     except BaseException:
@@ -46,7 +66,8 @@ def atomic_directory(target: Path) -> Iterator[Path]:
 
 def run_metrics(problem: Problem, controller: str, trajectory: Trajectory) -> dict:
     """The metrics object of a run of ``problem`` with ``controller``."""
-    return compute_metrics(trajectory, problem.name, controller, problem.plant.value, problem.dt)
+    return compute_metrics(trajectory, problem.name, controller, problem.plant.value, problem.dt,
+                           problem.limits.wheel_speed)
 
 
 def write_run(directory: Path, trajectory: Trajectory, metrics: dict, title: str) -> None:
@@ -54,7 +75,7 @@ def write_run(directory: Path, trajectory: Trajectory, metrics: dict, title: str
     directory = Path(directory)
     trajectory.write_csv(directory / "trajectory.csv")
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    plot_all([(metrics["controller"], trajectory)], directory, title)
+    plot_all([(metrics["controller"], trajectory)], directory, title, wheel_limit=metrics["wheel_speed_limit_m_s"])
 
 
 SUMMARY_COLUMNS = (

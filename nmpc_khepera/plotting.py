@@ -13,6 +13,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from .metrics import tracking_errors  # noqa: E402
 from .trajectory import Trajectory  # noqa: E402
@@ -21,6 +22,12 @@ Runs = Sequence[tuple[str, Trajectory]]
 
 _MM = 1e3  # errors are drawn in mm: the thesis's unit, and readable at this scale
 _DPI = 150
+# Overlaid runs differ in line style too, so a run hidden under another still shows.
+_STYLES = ("-", "-.", ":", (0, (5, 1.5, 1, 1.5)), (0, (8, 2)))
+
+
+def _style(index: int) -> dict:
+    return {"ls": _STYLES[index % len(_STYLES)], "lw": 1.6 if index == 0 else 1.3}
 
 
 def _save(fig, path: Path) -> Path:
@@ -37,8 +44,8 @@ def path_figure(runs: Runs, title: str = ""):
     ax.plot(first.x_ref, first.y_ref, "k--", lw=1.2, label="reference")
     # A fixed-point reference is a single point: mark where the reference ends.
     ax.plot(first.x_ref[-1], first.y_ref[-1], "kx", ms=9, mew=2, label="reference end")
-    for label, run in runs:
-        (line,) = ax.plot(run.x, run.y, lw=1.4, label=label)
+    for index, (label, run) in enumerate(runs):
+        (line,) = ax.plot(run.x, run.y, label=label, **_style(index))
         ax.plot(run.x[0], run.y[0], "o", color=line.get_color(), ms=6, mfc="none")
         ax.plot(run.x[-1], run.y[-1], "s", color=line.get_color(), ms=5)
     ax.plot([], [], "ko", mfc="none", label="start")
@@ -63,11 +70,11 @@ def _time_axis(ax, log_time: bool) -> None:
 def errors_figure(runs: Runs, title: str = "", log_time: bool = False):
     """x, y and wrapped heading errors against time; zero error drawn as the reference."""
     fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7.0, 7.0))
-    for label, run in runs:
+    for index, (label, run) in enumerate(runs):
         errors = tracking_errors(run)
-        axes[0].plot(run.t, errors["x"] * _MM, lw=1.2, label=label)
-        axes[1].plot(run.t, errors["y"] * _MM, lw=1.2, label=label)
-        axes[2].plot(run.t, errors["theta"], lw=1.2, label=label)
+        axes[0].plot(run.t, errors["x"] * _MM, label=label, **_style(index))
+        axes[1].plot(run.t, errors["y"] * _MM, label=label, **_style(index))
+        axes[2].plot(run.t, errors["theta"], label=label, **_style(index))
     for ax, name in zip(axes, ("x − x_ref [mm]", "y − y_ref [mm]", "θ − θ_ref [rad]")):
         ax.axhline(0.0, color="k", ls="--", lw=1.0, label="reference (zero error)")
         ax.set_ylabel(name)
@@ -78,18 +85,24 @@ def errors_figure(runs: Runs, title: str = "", log_time: bool = False):
     return fig
 
 
-def inputs_figure(runs: Runs, title: str = "", log_time: bool = False):
-    """Commanded v and ω against time, with the reference's own v and ω (dashed)."""
-    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7.0, 5.4))
+def inputs_figure(runs: Runs, title: str = "", log_time: bool = False, wheel_limit: float | None = None):
+    """Commanded v, ω and the larger wheel speed against time, with the reference's v, ω and the wheel limit."""
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(7.0, 7.4))
     _, first = runs[0]
-    for label, run in runs:
-        axes[0].step(run.t, run.v, where="post", lw=1.2, label=label)
-        axes[1].step(run.t, run.omega, where="post", lw=1.2, label=label)
+    for index, (label, run) in enumerate(runs):
+        axes[0].step(run.t, run.v, where="post", label=label, **_style(index))
+        axes[1].step(run.t, run.omega, where="post", label=label, **_style(index))
+        wheel = np.maximum(np.abs(run.v_left), np.abs(run.v_right))
+        axes[2].step(run.t, wheel, where="post", label=label, **_style(index))
     axes[0].plot(first.t, first.v_ref, "k--", lw=1.0, label="reference")
     axes[1].plot(first.t, first.omega_ref, "k--", lw=1.0, label="reference")
+    if wheel_limit is not None:
+        axes[2].axhline(wheel_limit, color="tab:red", ls="--", lw=1.0, label="wheel-speed limit")
+        axes[2].legend(fontsize=8, loc="best")
     axes[0].set_ylabel("v [m/s]")
     axes[1].set_ylabel("ω [rad/s]")
-    _time_axis(axes[1], log_time)
+    axes[2].set_ylabel("max(|V_l|, |V_r|) [m/s]")
+    _time_axis(axes[2], log_time)
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, loc="best")
@@ -101,12 +114,13 @@ def inputs_figure(runs: Runs, title: str = "", log_time: bool = False):
 FIGURES = ("path.png", "errors.png", "inputs.png")
 
 
-def plot_all(runs: Runs, directory: Path, title: str = "", log_time: bool = False) -> list[Path]:
+def plot_all(runs: Runs, directory: Path, title: str = "", log_time: bool = False,
+             wheel_limit: float | None = None) -> list[Path]:
     """Write every figure of :data:`FIGURES` into ``directory``; ``log_time`` for time plots."""
     directory = Path(directory)
     figures = (
         path_figure(runs, title),
         errors_figure(runs, title, log_time),
-        inputs_figure(runs, title, log_time),
+        inputs_figure(runs, title, log_time, wheel_limit),
     )
     return [_save(fig, directory / name) for fig, name in zip(figures, FIGURES)]

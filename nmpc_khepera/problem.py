@@ -21,9 +21,12 @@ from typing import Any, Iterable, Mapping
 from .catalog import Catalog
 from .errors import ProblemError, UnknownNameError
 from .model import AXLE_LENGTH_M, MAX_WHEEL_SPEED_M_S
-from .references import Reference
+from .references import Reference, make_reference
 
 Vector = tuple[float, ...]
+
+#: Longest run accepted (10⁷ samples: over a day at 10 ms).
+MAX_STEPS = 10_000_000
 
 
 class PlantKind(enum.Enum):
@@ -189,8 +192,11 @@ class Problem:
         object.__setattr__(self, "u0", _finite_vector("u0", self.u0, (2,), "2 numbers V,OMEGA"))
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ProblemError(f"dt: must be > 0 s, got {self.dt}")
-        if not isinstance(self.steps, int) or self.steps < 1:
-            raise ProblemError(f"steps: must be an integer ≥ 1, got {self.steps}")
+        if not isinstance(self.steps, int) or not 1 <= self.steps <= MAX_STEPS:
+            raise ProblemError(f"steps: must be an integer in 1 … {MAX_STEPS}, got {self.steps}")
+        if self.horizon.dt is not None and self.horizon.dt < self.dt * (1 - 1e-9):
+            raise ProblemError(f"horizon.dt: must be ≥ dt = {self.dt:g} s (a coarser prediction step), "
+                               f"got {self.horizon.dt:g}")
         Np, Nc = self.horizon.Np, self.horizon.Nc
         if len(self.weights.Q) not in (3, 3 * Np):
             raise ProblemError(f"weights.Q: expected 3 or 3·Np = {3 * Np} numbers, got {len(self.weights.Q)}")
@@ -292,6 +298,24 @@ def _field_hints(obj: Any) -> dict[str, Any]:
     return {name: hint for name, hint in typing.get_type_hints(type(obj)).items() if name in names}
 
 
+def _settable_keys(obj: Any, prefix: str) -> list[str]:
+    """Dotted leaf keys of a dataclass, as ``--set`` takes them."""
+    keys = []
+    for f in dataclasses.fields(obj):
+        if f.name in ("name", "description"):
+            continue
+        value = getattr(obj, f.name)
+        if f.name in _OPEN_SECTIONS:
+            keys.append(f"{prefix}{f.name}.<name>")
+        elif dataclasses.is_dataclass(value):
+            keys += _settable_keys(value, f"{prefix}{f.name}.")
+            if isinstance(value, Reference):
+                keys.append(f"{prefix}{f.name}.kind")
+        else:
+            keys.append(f"{prefix}{f.name}")
+    return keys
+
+
 def _apply_tree(obj: Any, tree: Mapping[str, Any], prefix: str) -> Any:
     """Replace the fields of a dataclass in one go, so cross-field checks see all changes."""
     hints = _field_hints(obj)
@@ -299,7 +323,7 @@ def _apply_tree(obj: Any, tree: Mapping[str, Any], prefix: str) -> Any:
     for name, sub in tree.items():
         key = f"{prefix}{name}"
         if name not in hints:
-            valid = ", ".join(f"{prefix}{n}" for n in hints)
+            valid = ", ".join(_settable_keys(obj, prefix))
             raise UnknownNameError(f"--set: unknown key {key!r}; valid: {valid}")
         if isinstance(sub, dict):
             current = getattr(obj, name)
@@ -345,6 +369,12 @@ def apply_overrides(problem: Problem, assignments: Iterable[str]) -> Problem:
         node[parts[-1]] = text
     if "name" in tree or "description" in tree:
         raise UnknownNameError("--set: 'name' and 'description' cannot be overridden")
+    reference_tree = tree.get("reference")
+    if isinstance(reference_tree, dict) and "kind" in reference_tree:
+        # A new kind of reference starts from that kind's defaults; its other keys then apply.
+        problem = dataclasses.replace(problem, reference=make_reference(reference_tree.pop("kind")))
+        if not reference_tree:
+            tree.pop("reference")
     updated = _apply_tree(problem, tree, "") if tree else problem
     extra = {section: {**getattr(updated, section), **values} for section, values in open_changes.items() if values}
     return dataclasses.replace(updated, **extra) if extra else updated

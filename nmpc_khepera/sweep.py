@@ -22,6 +22,7 @@ import csv
 import dataclasses
 import json
 import multiprocessing
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -29,7 +30,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from .catalog import Catalog
-from .controllers import configure, make_controller
+from .controllers import checked_controller, configure
 from .errors import ProblemError
 from .loop import run
 from .output import atomic_directory, markdown_table, run_metrics
@@ -100,6 +101,10 @@ class RunResult:
     trajectory: Trajectory
 
 
+def _ignore_interrupts() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _execute(spec: RunSpec, extra_dirs: tuple[Path, ...]) -> tuple[dict, Trajectory]:
     problem = spec.build(extra_dirs)
     trajectory, _ = run(problem, spec.controller)
@@ -141,8 +146,7 @@ def validate(experiment: Experiment, extra_dirs: Iterable[Path] = ()) -> None:
     if len(set(labels)) != len(labels):
         raise ProblemError(f"experiment {experiment.name}: run labels must be unique within a group")
     for spec in experiment.runs:
-        problem = spec.build(extra_dirs)
-        make_controller(spec.controller, problem.controller)
+        checked_controller(spec.build(extra_dirs), spec.controller)
 
 
 def run_experiment(
@@ -168,14 +172,23 @@ def run_experiment(
             if bar:
                 bar.update(index + 1)
     else:
-        # "spawn": fresh interpreters, the same behaviour on every platform.
+        # "spawn": fresh interpreters, the same behaviour on every platform. Workers ignore Ctrl-C:
+        # the parent cancels the pending runs and ends the workers itself.
         context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                      initializer=_ignore_interrupts)
+        try:
             futures = {pool.submit(_execute, spec, dirs): index for index, spec in enumerate(specs)}
             for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
                 outcomes[futures[future]] = future.result()
                 if bar:
                     bar.update(done)
+        except BaseException:
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     return [RunResult(spec, *outcome) for spec, outcome in zip(specs, outcomes)]
 
 
@@ -187,7 +200,7 @@ def _slug(label: str) -> str:
 def write_results(experiment: Experiment, results: Sequence[RunResult], directory: Path) -> str:
     """Write ``results.csv``, the group figures and ``summary.md``; return the summary."""
     directory = Path(directory)
-    metric_keys = list(results[0].metrics)
+    metric_keys = [key for key in results[0].metrics if key not in ("problem", "controller")]
     with open(directory / "results.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["group", "label", "problem", "controller", "overrides", *metric_keys])
@@ -203,7 +216,8 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
         for result in members:
             result.trajectory.write_csv(folder / f"{_slug(result.spec.label)}.csv")
         plot_all([(r.spec.label, r.trajectory) for r in members], folder, f"{experiment.name}: {group}",
-                 log_time=group in experiment.log_time_groups)
+                 log_time=group in experiment.log_time_groups,
+                 wheel_limit=min(r.metrics["wheel_speed_limit_m_s"] for r in members))
         sections.append(f"## {group}\n\n" + markdown_table([(r.spec.label, r.metrics) for r in members]))
     summary = "\n".join(sections)
     (directory / "summary.md").write_text(summary)

@@ -87,7 +87,7 @@ def test_x0_equals_form_and_negative_values(capsys, in_tmp):
         (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "horizon.Nc=-1"], "horizon.Nc"),
         (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "dt=0"], "dt: must be > 0"),
         (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "dt=-1"], "dt: must be > 0"),
-        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "steps=0"], "steps: must be an integer ≥ 1"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "steps=0"], "steps: must be an integer in 1 … 10000000"),
         (["simulate", "sine", "--controller", "lmpc-thetaref", "--plant", "moon"], "invalid choice: 'moon'"),
         (["simulate", "sine", "--controller", "lmpc-thetaref", "--seed", "x"], "--seed"),
         (["simulate", "sine"], "--controller"),

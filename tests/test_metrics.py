@@ -33,6 +33,14 @@ def test_metrics_against_hand_computed_values():
     assert m["solve_time_median_s"] == 2.5 and m["solve_time_max_s"] == 4  # the final stop is excluded
     assert set(TIMING_KEYS) <= set(m)
     assert m["steps"] == 4 and m["status_counts"] == {"ok": 4, "stopped": 1}
+    assert m["wheel_limit_exceeded_steps"] == 0
+
+
+def test_wheel_limit_excess_is_counted():
+    tr = make_trajectory(x=[0, 0, 0], y=[0, 0, 0], theta=[0, 0, 0], theta_ref=[0, 0, 0])
+    tr.v_left[:] = [0.5, -1.2, 0.0]
+    tr.v_right[:] = [1.0 + 1e-12, 0.3, 0.0]
+    assert compute_metrics(tr, "p", "c", "ideal", 0.5, wheel_limit=1.0)["wheel_limit_exceeded_steps"] == 1
 
 
 def test_lateral_error_sign_convention():

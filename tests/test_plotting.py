@@ -20,9 +20,13 @@ def test_figures_have_units_legends_and_reference():
     fig = errors_figure(data, log_time=True)
     assert [a.get_ylabel() for a in fig.axes] == ["x − x_ref [mm]", "y − y_ref [mm]", "θ − θ_ref [rad]"]
     assert fig.axes[-1].get_xlabel().startswith("t [s]") and fig.axes[-1].get_xscale() == "symlog"
-    fig = inputs_figure(data)
-    assert [a.get_ylabel() for a in fig.axes] == ["v [m/s]", "ω [rad/s]"]
+    fig = inputs_figure(data, wheel_limit=0.5)
+    assert [a.get_ylabel() for a in fig.axes] == ["v [m/s]", "ω [rad/s]", "max(|V_l|, |V_r|) [m/s]"]
     assert "reference" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "wheel-speed limit" in [t.get_text() for t in fig.axes[2].get_legend().get_texts()]
+    # Overlaid runs differ in line style, so one cannot hide the other.
+    styles = [line.get_linestyle() for line in path_figure(data).axes[0].get_lines()[2:4]]
+    assert styles[0] != styles[1]
     plt.close("all")
 
 

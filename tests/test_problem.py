@@ -97,7 +97,7 @@ def test_per_step_q_needs_three_times_np():
         ("dt=0", r"dt: must be > 0 s"),
         ("dt=-0.01", r"dt: must be > 0 s"),
         ("dt=fast", r"dt: expected a number, got 'fast'"),
-        ("steps=0", r"steps: must be an integer ≥ 1"),
+        ("steps=0", r"steps: must be an integer in 1"),
         ("weights.Q=1,x,3", r"weights\.Q: expected a number or comma-separated numbers"),
         ("weights.Lambda=-1,1", r"weights\.Lambda: weights must be ≥ 0"),
         ("limits.wheel_speed=0", r"limits\.wheel_speed: must be > 0"),

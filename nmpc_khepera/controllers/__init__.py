@@ -7,8 +7,9 @@ MPCs is one parametrised class, not copies.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 from ..errors import UnknownNameError
 from ..problem import Problem, apply_overrides
@@ -31,8 +32,8 @@ class ControllerSpec:
         One line for listings.
     preset : mapping
         ``controller.<param>`` values the name stands for.
-    problem_defaults : tuple of str
-        ``KEY=VALUE`` settings applied to a problem before the user's own
+    problem_defaults : callable
+        ``problem -> KEY=VALUE settings`` applied before the user's own
         ``--set`` overrides: the controller's own horizon and weights, where
         the problem's (the thesis's linear-MPC tuning) do not fit it.
     """
@@ -40,15 +41,24 @@ class ControllerSpec:
     cls: type[Controller]
     summary: str
     preset: Mapping[str, Any] = field(default_factory=dict)
-    problem_defaults: tuple[str, ...] = ()
+    problem_defaults: Callable[[Problem], tuple[str, ...]] = lambda problem: ()
 
 
-#: The nonlinear MPCs' own grid and weights: a 2 s look-ahead (20 × 0.1 s). With the thesis's
-#: 0.1 s horizon and heavy heading weight the lateral error freezes as in the linear MPC.
-NMPC_DEFAULTS = (
-    "horizon.Np=20", "horizon.Nc=19", "horizon.dt=0.1",
-    "weights.Q=1000,1000,1", "weights.Lambda=0.1,0.01", "weights.R=0,0",
-)  # fmt: skip
+#: The nonlinear MPCs' look-ahead, s, and their finest prediction step, s.
+NMPC_LOOKAHEAD_S = 2.0
+NMPC_STEP_S = 0.1
+
+
+def nmpc_defaults(problem: Problem) -> tuple[str, ...]:
+    """The nonlinear MPCs' own grid and weights: a 2 s look-ahead, 20 × 0.1 s at a 10 ms loop.
+
+    With the thesis's 0.1 s horizon and heavy heading weight the lateral error
+    freezes as in the linear MPC. The step is never finer than the loop's dt.
+    """
+    step = max(NMPC_STEP_S, problem.dt)
+    Np = max(int(math.ceil(NMPC_LOOKAHEAD_S / step - 1e-9)), 1)
+    return (f"horizon.Np={Np}", f"horizon.Nc={Np - 1}", f"horizon.dt={step!r}",
+            "weights.Q=1000,1000,1", "weights.Lambda=0.1,0.01", "weights.R=0,0")
 
 
 #: Registry of controllers by CLI name.
@@ -66,9 +76,9 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     ),
     "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as a sparse OSQP QP with wheel-speed (and Δu) bounds"),
     "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT or sqpmethod with qrqp / OSQP)",
-                           problem_defaults=NMPC_DEFAULTS),
+                           problem_defaults=nmpc_defaults),
     "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton, condensed)",
-                               problem_defaults=NMPC_DEFAULTS),
+                               problem_defaults=nmpc_defaults),
 }  # fmt: skip
 
 
@@ -82,7 +92,17 @@ def lookup(name: str) -> ControllerSpec:
 
 def configure(problem: Problem, name: str, overrides: Iterable[str] = ()) -> Problem:
     """``problem`` as controller ``name`` runs it: its defaults, then the user's overrides."""
-    return apply_overrides(apply_overrides(problem, lookup(name).problem_defaults), overrides)
+    return apply_overrides(apply_overrides(problem, lookup(name).problem_defaults(problem)), overrides)
+
+
+def checked_controller(problem: Problem, name: str) -> Controller:
+    """Build ``name`` for ``problem`` and reject settings it would ignore (``solver.*`` without a solver)."""
+    controller = make_controller(name, problem.controller)
+    if problem.solver and not controller.takes_solver_options:
+        key = next(iter(problem.solver))
+        raise UnknownNameError(f"--set: {name} has no solver options, got 'solver.{key}'; "
+                               f"controllers with a solver: {', '.join(n for n, s in CONTROLLERS.items() if s.cls.takes_solver_options)}")
+    return controller
 
 
 def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Controller:
@@ -91,4 +111,4 @@ def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Contr
     return spec.cls({**spec.preset, **(params or {})}, name=name)
 
 
-__all__ = ["CONTROLLERS", "Controller", "ControllerSpec", "configure", "lookup", "make_controller"]
+__all__ = ["CONTROLLERS", "Controller", "ControllerSpec", "checked_controller", "configure", "lookup", "make_controller"]

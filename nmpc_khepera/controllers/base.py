@@ -62,6 +62,8 @@ class Controller(abc.ABC):
     name: str = "controller"
     summary: ClassVar[str] = ""
     Params: ClassVar[type] = NoParams
+    #: Whether ``solver.<option>`` settings reach a solver.
+    takes_solver_options: ClassVar[bool] = False
 
     def __init__(self, params: Mapping[str, Any] | None = None, name: str | None = None) -> None:
         if name is not None:

@@ -142,6 +142,7 @@ class LinearMpcParams:
     def __post_init__(self) -> None:
         if not 0 < self.disturbance_gain <= 1:
             raise ValueError(f"controller.disturbance_gain: must be in (0, 1], got {self.disturbance_gain}")
+        self.trajectory_generator  # checks the generator's settings even when it is off
 
     @property
     def trajectory_generator(self) -> OnlineLinearTrajectory:

@@ -130,6 +130,7 @@ class QpLinearMpc(LinearPredictive):
     name = "lmpc-qp"
     summary = "linear MPC as a sparse OSQP QP with wheel-speed and Δu bounds"
     Params = QpParams
+    takes_solver_options = True
 
     def reset(self, problem: Problem) -> None:
         super().reset(problem)  # builds the kernel, and with it the QP's matrices
@@ -138,8 +139,12 @@ class QpLinearMpc(LinearPredictive):
         try:
             self._solver.setup(self._P_upper, np.zeros(self._layout.n_vars), self._A_matrix, self._lower,
                                self._upper, **settings)
-        except (ValueError, TypeError) as exc:
-            raise ProblemError(f"solver: OSQP rejected the settings {problem.solver}: {exc}") from exc
+        except Exception as exc:  # OSQP raises ValueError, TypeError or its own errors for bad settings
+            valid = ", ".join(n for n in dir(self._solver.settings) if not n.startswith("_")) \
+                if hasattr(self._solver, "settings") else ""
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ProblemError(f"solver: OSQP rejected {problem.solver}: {first}"
+                               + (f"; valid options: {valid}" if valid else "")) from None
 
     def build_kernel(self) -> ca.Function:
         """Lay out the sparse QP and generate the function of its per-step data."""

@@ -181,6 +181,7 @@ class Nmpc(PredictiveBase):
 
     name = "nmpc"
     summary = "nonlinear MPC, multiple shooting, solved to convergence"
+    takes_solver_options = True
 
     def reset(self, problem: Problem) -> None:
         super().reset(problem)

@@ -90,7 +90,8 @@ def artefact_key(kind: str, problem: Problem, params) -> str:
         "kind": kind,
         "generator": GENERATOR_VERSION,
         "casadi": ca.__version__,
-        "problem": _jsonable(dataclasses.replace(problem, name="", description="")),
+        # The controller settings enter through params (parsed), not as the problem's raw dict.
+        "problem": _jsonable(dataclasses.replace(problem, name="", description="", controller={})),
         "reference": [problem.reference.kind, _jsonable(problem.reference.params())],
         "params": _jsonable(params),
     }

@@ -33,15 +33,16 @@ class ControllerSpec:
     preset : mapping
         ``controller.<param>`` values the name stands for.
     problem_defaults : callable
-        ``problem -> KEY=VALUE settings`` applied before the user's own
-        ``--set`` overrides: the controller's own horizon and weights, where
-        the problem's (the thesis's linear-MPC tuning) do not fit it.
+        ``(problem, user settings) -> KEY=VALUE settings`` applied before the
+        user's own ``--set`` overrides: the controller's own horizon and
+        weights, where the problem's (the thesis's linear-MPC tuning) do not
+        fit it.
     """
 
     cls: type[Controller]
     summary: str
     preset: Mapping[str, Any] = field(default_factory=dict)
-    problem_defaults: Callable[[Problem], tuple[str, ...]] = lambda problem: ()
+    problem_defaults: Callable[[Problem, Mapping[str, str]], tuple[str, ...]] = lambda problem, user: ()
 
 
 #: The nonlinear MPCs' look-ahead, s, and their finest prediction step, s.
@@ -49,15 +50,22 @@ NMPC_LOOKAHEAD_S = 2.0
 NMPC_STEP_S = 0.1
 
 
-def nmpc_defaults(problem: Problem) -> tuple[str, ...]:
+def nmpc_defaults(problem: Problem, user: Mapping[str, str]) -> tuple[str, ...]:
     """The nonlinear MPCs' own grid and weights: a 2 s look-ahead, 20 × 0.1 s at a 10 ms loop.
 
     With the thesis's 0.1 s horizon and heavy heading weight the lateral error
-    freezes as in the linear MPC. The step is never finer than the loop's dt.
+    freezes as in the linear MPC. The step is never finer than the loop's dt
+    (``dt`` as the user sets it); Nc defaults to Np − 1 for the user's Np too.
     """
-    step = max(NMPC_STEP_S, problem.dt)
-    Np = max(int(math.ceil(NMPC_LOOKAHEAD_S / step - 1e-9)), 1)
-    return (f"horizon.Np={Np}", f"horizon.Nc={Np - 1}", f"horizon.dt={step!r}",
+    try:
+        dt = float(user.get("dt", problem.dt))
+        Np = int(user["horizon.Np"]) if "horizon.Np" in user else None
+    except ValueError:
+        return ()  # a malformed value: the user's own setting reports it
+    step = max(NMPC_STEP_S, dt)
+    if Np is None:
+        Np = max(int(math.ceil(NMPC_LOOKAHEAD_S / step - 1e-9)), 1)
+    return (f"horizon.Np={Np}", f"horizon.Nc={max(Np - 1, 0)}", f"horizon.dt={step!r}",
             "weights.Q=1000,1000,1", "weights.Lambda=0.1,0.01", "weights.R=0,0")
 
 
@@ -92,7 +100,11 @@ def lookup(name: str) -> ControllerSpec:
 
 def configure(problem: Problem, name: str, overrides: Iterable[str] = ()) -> Problem:
     """``problem`` as controller ``name`` runs it: its defaults, then the user's overrides."""
-    return apply_overrides(apply_overrides(problem, lookup(name).problem_defaults(problem)), overrides)
+    overrides = list(overrides)
+    user = dict(a.partition("=")[::2] for a in overrides)
+    user = {key.strip(): value for key, value in user.items()}
+    # One application: the user's settings come later and win, and cross-field checks see both.
+    return apply_overrides(problem, [*lookup(name).problem_defaults(problem, user), *overrides])
 
 
 def checked_controller(problem: Problem, name: str) -> Controller:

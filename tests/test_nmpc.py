@@ -1,0 +1,120 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from nmpc_khepera.controllers import configure, make_controller
+from nmpc_khepera.loop import run
+from nmpc_khepera.metrics import tracking_errors
+from nmpc_khepera.problem import load_problem
+
+
+def lateral_after(name, problem_name="x_axis", extra=()):
+    problem = configure(load_problem(problem_name), name, extra)
+    trajectory, _ = run(problem, name)
+    return tracking_errors(trajectory), trajectory
+
+
+@pytest.mark.parametrize("name", ["nmpc", "nmpc-rti"])
+def test_nonlinear_mpc_removes_the_lateral_offset_the_linear_mpc_keeps(name):
+    errors, trajectory = lateral_after(name)
+    last = trajectory.t >= trajectory.t[-1] - 1.0
+    assert np.max(np.abs(errors["lateral"][last])) < 1e-4
+    linear, _ = lateral_after("lmpc-thetaref")
+    assert abs(linear["lateral"][-1]) > 5e-3
+
+
+def test_default_grid_is_a_two_second_lookahead():
+    problem = configure(load_problem("x_axis"), "nmpc")
+    assert (problem.horizon.Np, problem.horizon.dt) == (20, 0.1)
+    slow = configure(load_problem("point_to_point"), "nmpc")  # Ts = 120 ms: the step follows the loop
+    assert slow.horizon.dt == 0.12 and slow.horizon.Np * slow.horizon.dt >= 2.0
+    user = configure(load_problem("x_axis"), "nmpc", ["horizon.Np=7"])  # the user wins, Nc follows
+    assert (user.horizon.Np, user.horizon.Nc) == (7, 6)
+
+
+def test_solvers_agree_on_the_first_input():
+    problem = configure(load_problem("sine"), "nmpc", ["horizon.Np=8", "horizon.Nc=7"])
+    x = np.array([0.05, 0.03, 0.6])
+    inputs = {}
+    for solver in ("ipopt", "sqp-qrqp", "sqp-osqp"):
+        controller = make_controller("nmpc", {"solver": solver})
+        controller.reset(problem)
+        command = controller.step(0.0, x, problem.reference)
+        assert command.info.status.value == "ok"
+        inputs[solver] = np.array([command.v, command.omega])
+    np.testing.assert_allclose(inputs["sqp-qrqp"], inputs["ipopt"], atol=1e-6)
+    np.testing.assert_allclose(inputs["sqp-osqp"], inputs["ipopt"], atol=1e-5)
+
+
+def test_rti_tracks_the_sine_within_5_percent_of_nmpc():
+    rms = {}
+    for name in ("nmpc", "nmpc-rti"):
+        errors, _ = lateral_after(name, "sine")
+        rms[name] = np.sqrt(np.mean(errors["position"] ** 2))
+    assert rms["nmpc-rti"] <= 1.05 * rms["nmpc"]
+
+
+@pytest.mark.parametrize("name", ["nmpc", "nmpc-rti"])
+@pytest.mark.parametrize("x0", ["x0=-0.04,0.06,3.93", "x0=0.3,-0.2,-2"])
+def test_wheel_bounds_hold_from_demanding_initial_poses(name, x0):
+    problem = configure(load_problem("sine"), name, ["limits.wheel_speed=0.1", x0, "steps=400"])
+    trajectory, _ = run(problem, name)
+    wheels = np.maximum(np.abs(trajectory.v_left), np.abs(trajectory.v_right))
+    assert wheels.max() <= 0.1 * (1 + 1e-12)
+    assert wheels.max() > 0.099  # the bound was active
+    assert np.all(trajectory.status[:-1] == "ok")
+
+
+def test_iteration_limit_without_a_plan_stops_the_robot():
+    problem = configure(load_problem("sine"), "nmpc", ["solver.ipopt.max_iter=0", "steps=20"])
+    trajectory, _ = run(problem, "nmpc")
+    assert set(trajectory.status[:-1]) == {"fallback"}
+    assert np.all(trajectory.v == 0) and np.all(trajectory.omega == 0)
+
+
+def test_iteration_limit_with_a_plan_applies_the_shifted_plan():
+    problem = configure(load_problem("sine"), "nmpc")
+    controller = make_controller("nmpc")
+    controller.reset(problem)
+    x = np.array(problem.x0)
+    controller.step(0.0, x, problem.reference)
+    limited = make_controller("nmpc")
+    limited.reset(configure(load_problem("sine"), "nmpc", ["solver.ipopt.max_iter=0"]))
+    controller._solver = limited._solver  # inject the failing solver
+    for k, t in enumerate((0.01, 0.05, 0.12, 0.25)):
+        command = controller.step(t, x, problem.reference)
+        assert command.info.status.value == "max_iter"
+        expected = controller.plan.U[int(np.floor(t / 0.1 + 1e-9))]
+        np.testing.assert_allclose([command.v, command.omega], expected)
+
+
+@pytest.mark.parametrize("name", ["nmpc", "nmpc-rti"])
+def test_nan_measurement_uses_the_plan_then_stops(name):
+    problem = configure(load_problem("sine"), name)
+    controller = make_controller(name)
+    controller.reset(problem)
+    x = np.array(problem.x0)
+    assert controller.step(0.0, x, problem.reference).info.status.value == "ok"
+    planned = controller.plan.input_at(0.01)
+    command = controller.step(0.01, np.array([np.nan, 0.0, 0.0]), problem.reference)
+    assert command.info.status.value == "fallback"
+    np.testing.assert_allclose([command.v, command.omega], planned)
+    # Past the end of the plan there is nothing left to apply: stop.
+    late = controller.step(100.0, np.array([np.nan, 0.0, 0.0]), problem.reference)
+    assert (late.v, late.omega) == (0.0, 0.0)
+    fresh = make_controller(name)
+    fresh.reset(problem)
+    none = fresh.step(0.0, np.array([np.nan, 0.0, 0.0]), problem.reference)
+    assert (none.v, none.omega) == (0.0, 0.0)
+
+
+def test_unknown_solver_option_is_one_clear_error():
+    from nmpc_khepera.errors import ProblemError
+
+    problem = configure(load_problem("sine"), "nmpc", ["solver.warp=3"])
+    with pytest.raises(ProblemError, match="solver: ipopt rejected"):
+        make_controller("nmpc").reset(problem)
+    problem = dataclasses.replace(problem, solver={})
+    with pytest.raises(Exception, match="controller.solver"):
+        make_controller("nmpc", {"solver": "magic"})

@@ -391,6 +391,7 @@ def sqp_solver(problem: Problem, params) -> ca.Function:
 
 def load_sqp(problem: Problem, params) -> ca.Function:
     """The compiled ``sqpmethod`` solver of ``nmpc`` (same inputs and outputs as ``nlpsol``)."""
+    params = dataclasses.replace(params, compiled=False)
     key = artefact_key("nmpc-sqp", problem, params)
     library = cached_library(key, "nmpc_sqp", lambda: [sqp_solver(problem, params)])
     return ca.external("nmpc_sqp", str(library))

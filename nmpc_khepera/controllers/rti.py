@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
-
 import casadi as ca
 import numpy as np
 
@@ -36,17 +34,10 @@ from ..fastcall import FastFunction
 from ..model import NU, NX
 from ..problem import Problem
 from ..references import Reference
-from .nmpc import NmpcParams, PredictiveBase
+from .nmpc import PredictiveBase
 from .ocp import TrackingOcp
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RtiParams(NmpcParams):
-    """Settings of ``nmpc-rti``: the NMPC's, plus ``compiled`` (load the C library of ``codegen``)."""
-
-    compiled: bool = False
 
 
 def _stage_residuals(ocp: TrackingOcp):
@@ -174,7 +165,6 @@ class RealTimeIteration(PredictiveBase):
 
     name = "nmpc-rti"
     summary = "nonlinear MPC by real-time iteration (one Gauss–Newton step per sample)"
-    Params = RtiParams
 
     def reset(self, problem: Problem) -> None:
         super().reset(problem)

@@ -112,6 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem_options(codegen)
     codegen.add_argument("--controller", required=True, metavar="NAME", help="nmpc-rti, nmpc or lmpc-qp")
 
+    bench = commands.add_parser("bench", help="time IPOPT, the generated sqpmethod and the RTI side by side")
+    bench.add_argument("--horizons", default="10,20,50", metavar="N,N,...", help="horizons Np (default 10,20,50)")
+    bench.add_argument("--steps", type=int, default=300, help="closed-loop steps per solver (default 300)")
+    bench.add_argument("--no-c-main", action="store_true", help="skip building and running the C main")
+
     demo = commands.add_parser("demo", help="the main job: every controller on the thesis scenarios")
     demo.add_argument("--out", metavar="DIR", type=Path, default=Path("out"), help="output directory (default out)")
     return parser
@@ -248,6 +253,23 @@ def _cmd_codegen(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_bench, table
+
+    try:
+        horizons = [int(n) for n in args.horizons.split(",")]
+    except ValueError:
+        raise ProblemError(f"--horizons: expected comma-separated integers ≥ 1, got {args.horizons!r}") from None
+    if not horizons or min(horizons) < 1:
+        raise ProblemError(f"--horizons: expected comma-separated integers ≥ 1, got {args.horizons!r}")
+    if args.steps < 30:
+        raise ProblemError(f"--steps: must be ≥ 30 (20 warm-up steps are dropped), got {args.steps}")
+    rows = run_bench(horizons, args.steps, c_main=not args.no_c_main,
+                     progress=lambda line: print(line, file=sys.stderr))
+    print(table(rows))
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -261,6 +283,7 @@ _COMMANDS = {
     "compare": _cmd_compare,
     "sweep": _cmd_sweep,
     "codegen": _cmd_codegen,
+    "bench": _cmd_bench,
     "demo": _cmd_demo,
 }
 

@@ -147,3 +147,12 @@ def test_sweep_command_and_its_errors(capsys, in_tmp, tmp_path_factory):
         code, _, err = invoke(capsys, *args, "--out", "other")
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err
     assert not (in_tmp / "other").exists()
+
+
+def test_bench_command_small(capsys):
+    code, out, err = invoke(capsys, "bench", "--horizons", "4", "--steps", "40", "--no-c-main")
+    assert code == 0, err
+    rows = [line for line in out.splitlines() if line.startswith("| 4 |")]
+    assert [row.split("|")[2].strip() for row in rows] == ["ipopt", "sqp-qrqp (C)", "rti (Python)", "rti (C lib)"]
+    code, _, err = invoke(capsys, "bench", "--horizons", "x")
+    assert code == 2 and "--horizons" in err

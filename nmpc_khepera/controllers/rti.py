@@ -179,7 +179,7 @@ class RealTimeIteration(PredictiveBase):
         self._data: np.ndarray | None = None
         self._w_bar: np.ndarray | None = None
         self._t_prepared: float | None = None
-        self.preparation_time_s = 0.0
+        self.preparation_times: list[float] = []  # s, one per preparation phase
 
     def _prepare_for(self, t: float, x_guess: np.ndarray, reference: Reference) -> None:
         """Preparation phase for the sample at time t."""
@@ -190,7 +190,7 @@ class RealTimeIteration(PredictiveBase):
         p = self.ocp.parameters(x_guess, poses, inputs, self._u_prev)
         self._data = self._prepare(self._w_bar, p)[0].copy()
         self._t_prepared = t
-        self.preparation_time_s = time.perf_counter() - started
+        self.preparation_times.append(time.perf_counter() - started)
 
     def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         x_hat = np.asarray(x_hat, dtype=float)

@@ -1,0 +1,113 @@
+"""NMPC timing, side by side in one run: ``nmpc-khepera bench`` and ``benchmarks/nmpc.py``.
+
+For each horizon Np (prediction step 0.1 s, the sine problem, 10 ms loop),
+every solver runs the same closed loop and reports the per-step solve time
+(median, p99), its ratio to IPOPT, and the closed-loop RMS position error:
+
+* ``ipopt``: ``nmpc`` with IPOPT, in-process (the reference);
+* ``sqp-qrqp (C)``: ``nmpc`` with CasADi's sqpmethod + qrqp, generated to C
+  and loaded in-process;
+* ``rti (Python)``: ``nmpc-rti`` with CasADi's in-process virtual machine;
+* ``rti (C lib)``: ``nmpc-rti`` with the compiled library, from Python;
+* ``rti (C main)``: the generated C ``main`` running the closed loop alone.
+
+For the RTI the step time is the feedback phase (what the measurement waits
+for); the preparation phase, which runs while the robot moves, is reported
+next to it.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .controllers import configure, make_controller
+from .loop import simulate
+from .metrics import tracking_errors
+from .plant import make_plant
+from .problem import load_problem
+
+
+@dataclass(frozen=True)
+class BenchRow:
+    """One solver at one horizon."""
+
+    Np: int
+    solver: str
+    median_us: float
+    p99_us: float
+    ratio_to_ipopt: float  # ipopt median / this median
+    rms_mm: float
+    preparation_us: float | None = None
+
+
+def _stats(samples) -> tuple[float, float]:
+    samples = np.asarray(samples) * 1e6
+    return float(np.median(samples)), float(np.percentile(samples, 99))
+
+
+def _closed_loop(problem, name: str, params: dict, warmup: int):
+    controller = make_controller(name, params)
+    trajectory = simulate(problem, controller, make_plant(problem))
+    preparation = getattr(controller, "preparation_times", [])
+    times = trajectory.solve_time_s[warmup:-1]
+    rms = float(np.sqrt(np.mean(tracking_errors(trajectory)["position"] ** 2)) * 1e3)
+    return times, rms, (np.median(preparation[warmup:]) * 1e6 if preparation else None)
+
+
+def _c_main(problem, out: Path) -> tuple[float, float, float]:
+    from . import codegen
+
+    codegen.generate_rti_package(problem, make_controller("nmpc-rti").params, out)
+    result = subprocess.run([str(out / "rti_main")], capture_output=True, text=True, timeout=600)
+    found = {m.group(1): (float(m.group(2)), float(m.group(3)))
+             for m in re.finditer(r"^(\S[\w+]*)\s+median\s+([\d.]+) us\s+p99\s+([\d.]+) us", result.stdout, re.M)}
+    return found["feedback"][0], found["feedback"][1], found["preparation"][0]
+
+
+def run_bench(horizons: Sequence[int] = (10, 20, 50), steps: int = 300, warmup: int = 20,
+              c_main: bool = True, progress=print) -> list[BenchRow]:
+    """Time every solver at every horizon (see the module docstring)."""
+    rows = []
+    for Np in horizons:
+        problem = configure(load_problem("sine"), "nmpc", [f"horizon.Np={Np}", f"horizon.Nc={Np - 1}",
+                                                           f"steps={steps}"])
+        results = {}
+        for label, name, params in [
+            ("ipopt", "nmpc", {}),
+            ("sqp-qrqp (C)", "nmpc", {"solver": "sqp-qrqp", "compiled": True}),
+            ("rti (Python)", "nmpc-rti", {}),
+            ("rti (C lib)", "nmpc-rti", {"compiled": True}),
+        ]:
+            started = time.perf_counter()
+            results[label] = _closed_loop(problem, name, params, warmup)
+            progress(f"Np={Np} {label}: {time.perf_counter() - started:.1f} s (including any code generation)")
+        ipopt_median = _stats(results["ipopt"][0])[0]
+        for label, (times, rms, preparation) in results.items():
+            median, p99 = _stats(times)
+            rows.append(BenchRow(Np, label, median, p99, ipopt_median / median, rms, preparation))
+        if c_main:
+            with tempfile.TemporaryDirectory() as folder:
+                median, p99, preparation = _c_main(problem, Path(folder))
+            rms = results["rti (C lib)"][1]  # the same generated code and plant
+            rows.append(BenchRow(Np, "rti (C main)", median, p99, ipopt_median / median, rms, preparation))
+            progress(f"Np={Np} rti (C main): done")
+    return rows
+
+
+def table(rows: Sequence[BenchRow]) -> str:
+    """The Markdown table of :func:`run_bench`."""
+    lines = ["| Np | solver | median [µs] | p99 [µs] | IPOPT ÷ this | RMS error [mm] | RTI preparation [µs] |",
+             "|---:|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        prep = f"{r.preparation_us:.1f}" if r.preparation_us is not None else "—"
+        lines.append(f"| {r.Np} | {r.solver} | {r.median_us:.1f} | {r.p99_us:.1f} | {r.ratio_to_ipopt:.1f} | "
+                     f"{r.rms_mm:.4f} | {prep} |")
+    return "\n".join(lines)

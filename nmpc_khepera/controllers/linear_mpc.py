@@ -309,6 +309,19 @@ class LinearPredictive(Controller):
             self._on_reference[id(reference)] = entry
         return entry[1]
 
+    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
+        started = time.perf_counter()
+        x_hat = np.asarray(x_hat, dtype=float)
+        outputs = self.evaluate(t, x_hat, reference)
+        if outputs is None:  # inside the generator's stop ball
+            self._remember(np.zeros(NU))
+            return Command.stop(Status.STOPPED, time.perf_counter() - started)
+        return self.command(t, outputs, started)
+
+    @abc.abstractmethod
+    def command(self, t: float, outputs: list[np.ndarray], started: float) -> Command:
+        """Turn the kernel's outputs into this sample's command."""
+
     def evaluate(self, t: float, x_hat: np.ndarray, reference: Reference) -> list[np.ndarray] | None:
         """The kernel's outputs for this sample, or ``None`` inside the generator's stop ball."""
         disturbance, offset = self.corrections(x_hat)
@@ -361,13 +374,7 @@ class LinearMpc(LinearPredictive):
         return condensed_solver(self._jacobians, self._h, self._Np, self._T, self._D, self._Q, self._Lambda,
                                 self._R)
 
-    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
-        start = time.perf_counter()
-        x_hat = np.asarray(x_hat, dtype=float)
-        outputs = self.evaluate(t, x_hat, reference)
-        if outputs is None:
-            self._remember(np.zeros(NU))
-            return Command.stop(Status.STOPPED, time.perf_counter() - start)
+    def command(self, t: float, outputs: list[np.ndarray], started: float) -> Command:
         u = outputs[0][:NU].copy()
         self._remember(u)
-        return Command(float(u[0]), float(u[1]), SolveInfo(Status.OK, 1, time.perf_counter() - start))
+        return Command(float(u[0]), float(u[1]), SolveInfo(Status.OK, 1, time.perf_counter() - started))

@@ -32,7 +32,6 @@ from ..command import Command, SolveInfo, Status
 from ..errors import ProblemError
 from ..model import NU, NX, UnicycleModel
 from ..problem import Problem
-from ..references import Reference
 from .linear_kernel import qp_data_function
 from .linear_mpc import InputForm, LinearMpcParams, LinearPredictive
 
@@ -190,13 +189,7 @@ class QpLinearMpc(LinearPredictive):
             self._order, self._column_scale, self._scale, self._Q, self._D, self._R,
         )
 
-    def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
-        start = time.perf_counter()
-        x_hat = np.asarray(x_hat, dtype=float)
-        outputs = self.evaluate(t, x_hat, reference)
-        if outputs is None:
-            self._remember(np.zeros(NU))
-            return Command.stop(Status.STOPPED, time.perf_counter() - start)
+    def command(self, t: float, outputs: list[np.ndarray], started: float) -> Command:
         Ax, q, rhs = outputs
         layout = self._layout
         lower, upper = self._lower, self._upper
@@ -209,7 +202,7 @@ class QpLinearMpc(LinearPredictive):
         self._solver.update(q=q, l=lower, u=upper, Ax=Ax)
         result = self._solver.solve(raise_error=False)
         status = _USABLE.get(result.info.status)
-        elapsed = time.perf_counter() - start
+        elapsed = time.perf_counter() - started
         inputs = slice(layout.n_states, layout.n_states + NU)
         u = result.x[inputs] * self._scale[inputs] if result.x is not None else np.full(NU, np.nan)
         if status is None or not np.all(np.isfinite(u)):

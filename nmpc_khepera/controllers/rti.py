@@ -39,6 +39,9 @@ from .ocp import TrackingOcp
 
 log = logging.getLogger(__name__)
 
+#: Largest Np whose Gauss–Newton products are generated element by element (see rti_functions).
+EXPAND_PRODUCTS_UP_TO = 30
+
 
 def _stage_residuals(ocp: TrackingOcp):
     """The residual as a function of (w, p): used for its Jacobians."""
@@ -104,16 +107,21 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Functi
     a = residual + ca.mtimes(J_x, c_all)
     M = ca.mtimes(J_x, Gamma_all)
     N = ca.mtimes(J_x, Phi_all) + J_u
-    H = ca.mtimes(N.T, N)
-    g0 = ca.mtimes(N.T, a)
-    G = ca.mtimes(N.T, M)
     W = np.kron(np.eye(Nc + 1), ocp.wheel_matrix)
     wheels_bar = ca.mtimes(ca.DM(W), ca.vertcat(*U_dec))
-    condense = ca.Function("rti_condense", [w_bar, p], [H, g0, G, Gamma_all, Phi_all, c_all, wheels_bar])
-
-    # Preparation in MX: the SX condensing, then one LDLᵀ factorisation for both right-hand sides.
+    # The Gauss–Newton products NᵀN, Nᵀa, NᵀM: expanded element by element (fastest code) up to
+    # EXPAND_PRODUCTS_UP_TO; beyond, their Np³ expressions would make the C file too large to
+    # compile in reasonable time, so they stay sparse matrix products (MX).
     w_mx, p_mx = ca.MX.sym("w_bar", layout.n_w), ca.MX.sym("p", ocp.n_p)
-    H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = condense(w_mx, p_mx)
+    if Np <= EXPAND_PRODUCTS_UP_TO:
+        H, g0, G = ca.mtimes(N.T, N), ca.mtimes(N.T, a), ca.mtimes(N.T, M)
+        condense = ca.Function("rti_condense", [w_bar, p], [H, g0, G, Gamma_all, Phi_all, c_all, wheels_bar])
+        H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = condense(w_mx, p_mx)
+    else:
+        condense = ca.Function("rti_condense", [w_bar, p], [N, a, M, Gamma_all, Phi_all, c_all, wheels_bar])
+        N_, a_, M_, Gamma_, Phi_, c_, wheels_ = condense(w_mx, p_mx)
+        H_, g0_, G_ = ca.mtimes(N_.T, N_), ca.mtimes(N_.T, a_), ca.mtimes(N_.T, M_)
+    # Preparation: the condensing, then one LDLᵀ solve for both right-hand sides.
     K = ca.solve(H_, ca.horzcat(g0_, G_), "ldl")
     packed = [ca.vec(K), ca.vec(H_), g0_, ca.vec(G_), ca.vec(Gamma_), ca.vec(Phi_), c_, wheels_]
     sizes = [n_u * (1 + NX), n_u * n_u, n_u, n_u * NX, n_x * NX, n_x * n_u, n_x, n_u]

@@ -42,3 +42,27 @@ def flat_to_unicycle(dx, dy, ddx, ddy):
     v = ca.sqrt(speed_sq)
     omega = ca.if_else(moving, (dx * ddy - dy * ddx) / ca.if_else(moving, speed_sq, 1.0), 0.0)
     return theta, v, omega
+
+
+def unicycle_to_flat(theta, v, omega, dv):
+    """The flat output's derivatives from heading, speed, turn rate and acceleration (eq. 33 inverted).
+
+    ẋ = v cos θ, ẏ = v sin θ, ẍ = v̇ cos θ − v ω sin θ, ÿ = v̇ sin θ + v ω cos θ.
+
+    Returns
+    -------
+    dx, dy, ddx, ddy : casadi.SX
+    """
+    c, s = ca.cos(theta), ca.sin(theta)
+    return v * c, v * s, dv * c - v * omega * s, dv * s + v * omega * c
+
+
+def flat_functions() -> tuple[ca.Function, ca.Function]:
+    """Numeric ``to_unicycle(ẋ, ẏ, ẍ, ÿ) -> (θ, v, ω)`` and ``to_flat(θ, v, ω, v̇) -> (ẋ, ẏ, ẍ, ÿ)``."""
+    dx, dy, ddx, ddy = (ca.SX.sym(n) for n in ("dx", "dy", "ddx", "ddy"))
+    theta, v, omega, dv = (ca.SX.sym(n) for n in ("theta", "v", "omega", "dv"))
+    to_unicycle = ca.Function("flat_to_unicycle", [dx, dy, ddx, ddy], list(flat_to_unicycle(dx, dy, ddx, ddy)),
+                              ["dx", "dy", "ddx", "ddy"], ["theta", "v", "omega"])
+    to_flat = ca.Function("unicycle_to_flat", [theta, v, omega, dv], list(unicycle_to_flat(theta, v, omega, dv)),
+                          ["theta", "v", "omega", "dv"], ["dx", "dy", "ddx", "ddy"])
+    return to_unicycle, to_flat

@@ -3,6 +3,10 @@
 The controller sees the plant's pose (the estimation issue puts an estimator
 in between). A command that is not finite is never applied: the loop logs it
 and stops the robot for that sample (status ``fallback``).
+
+A controller with continuous internal dynamics (``continuous = True``, the
+EBCUF observer) is integrated together with the plant instead, by an
+adaptive Runge–Kutta method; the trajectory then samples that solution.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import time
 from typing import Callable
 
 import numpy as np
+from scipy.integrate import solve_ivp
 
 from .command import Command, Status
 from .controllers.base import Controller
@@ -43,6 +48,8 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
     Trajectory
         N + 1 rows; the last row's command is the final stop.
     """
+    if getattr(controller, "continuous", False):
+        return _simulate_continuous(problem, controller, plant, progress)
     steps, dt = problem.steps, problem.dt
     reference = problem.reference
     times = dt * np.arange(steps + 1)
@@ -72,7 +79,11 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
             progress(k + 1, steps)
     states[steps] = state
     statuses[steps] = Status.STOPPED.value
+    return _trajectory(problem, times, states, commands, solve_times, iterations, statuses)
 
+
+def _trajectory(problem, times, states, commands, solve_times, iterations, statuses) -> Trajectory:
+    reference = problem.reference
     sample = reference.sample(times)
     wheels = UnicycleModel(problem.model.axle_length).wheel_speeds(commands[:, 0], commands[:, 1])
     return Trajectory(
@@ -82,6 +93,56 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
         solve_time_s=solve_times, status=statuses, iterations=iterations,
         v_ref=sample.v, omega_ref=sample.omega,
     )  # fmt: skip
+
+
+#: Tolerances of the adaptive integration in continuous time (Dormand–Prince, like ode45).
+CONTINUOUS_RTOL = 1e-8
+CONTINUOUS_ATOL = 1e-11
+
+
+def _simulate_continuous(problem: Problem, controller, plant, progress: Progress | None) -> Trajectory:
+    """Plant and controller dynamics integrated together; the rows sample the solution at k·dt.
+
+    The controller provides ``internal`` (its state after ``reset``) and
+    ``continuous_dynamics(t, x, z, reference) -> (v, ω, ż)``; the plant provides
+    ``derivative(x, v, ω)``.
+    """
+    steps, dt = problem.steps, problem.dt
+    reference = problem.reference
+    times = dt * np.arange(steps + 1)
+    controller.reset(problem)
+    x0 = plant.reset(problem.x0)
+    z0 = np.asarray(controller.internal, dtype=float)
+    n = len(x0)
+
+    def rhs(t, s):
+        v, omega, dz = controller.continuous_dynamics(t, s[:n], s[n:], reference)
+        return np.concatenate([plant.derivative(s[:n], v, omega), dz])
+
+    started = time.perf_counter()
+    solution = solve_ivp(rhs, (0.0, times[-1]), np.concatenate([x0, z0]), method="RK45", t_eval=times,
+                         rtol=CONTINUOUS_RTOL, atol=CONTINUOUS_ATOL)
+    if not solution.success:
+        log.warning("continuous integration failed: %s", solution.message)
+    elapsed = time.perf_counter() - started
+    reached = solution.y.shape[1]
+    states = np.full((steps + 1, n), np.nan)
+    states[:reached] = solution.y[:n].T
+    commands = np.zeros((steps + 1, 2))
+    statuses = np.full(steps + 1, Status.OK.value, dtype=object)
+    for k in range(min(reached, steps)):
+        v, omega, _ = controller.continuous_dynamics(times[k], solution.y[:n, k], solution.y[n:, k], reference)
+        commands[k] = v, omega
+        if progress is not None:
+            progress(k + 1, steps)
+    if reached < steps + 1:  # the integrator stopped early: hold the last state, robot stopped
+        states[reached:] = states[reached - 1]
+        statuses[reached - 1 :] = Status.FALLBACK.value
+    statuses[steps] = Status.STOPPED.value
+    plant.reset(states[-1])
+    controller.internal = solution.y[n:, -1].copy()
+    solve_times = np.full(steps + 1, elapsed / max(steps, 1))  # the integration is shared by all samples
+    return _trajectory(problem, times, states, commands, solve_times, np.zeros(steps + 1, dtype=int), statuses)
 
 
 def run(problem: Problem, controller_name: str, seed: int | None = None, progress: Progress | None = None):

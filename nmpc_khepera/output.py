@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -101,7 +102,8 @@ def markdown_table(rows: Sequence[tuple[str, dict]]) -> str:
         for _, key in SUMMARY_COLUMNS[1:]:
             value = metrics[key]
             if key.endswith("_m"):
-                cells.append(f"{value * 1e3:.3f}")
+                mm = value * 1e3
+                cells.append(f"{mm:.3g}" if abs(mm) >= 1e5 or not math.isfinite(mm) else f"{mm:.3f}")
             elif key.endswith("_s"):
                 cells.append(f"{value * 1e6:.0f}")
             else:

@@ -17,6 +17,7 @@ from .base import Controller
 from .linear_mpc import LinearMpc
 from .linear_mpc_qp import QpLinearMpc
 from .nmpc import Nmpc
+from .ebcuf import Ebcuf
 from .rti import RealTimeIteration
 
 
@@ -87,6 +88,12 @@ CONTROLLERS: dict[str, ControllerSpec] = {
                            problem_defaults=nmpc_defaults),
     "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton, condensed)",
                                problem_defaults=nmpc_defaults),
+    "ebcuf-a": ControllerSpec(Ebcuf, "EBCUF case A: v and ω from flatness, x and y measured (§4.4.1)", {"case": "a"}),
+    "ebcuf-b": ControllerSpec(Ebcuf, "EBCUF case B: v from flatness, ω = Kp·(θ̂ − θ) (§4.4.2)", {"case": "b"}),
+    "ebcuf-c": ControllerSpec(Ebcuf, "EBCUF case C: flat ω plus Kp·(θ̂ − θ) (§4.4.3, eq. 69)", {"case": "c"}),
+    "ebcuf-d": ControllerSpec(Ebcuf, "EBCUF case D: reduced-order observer of ẋ, ẏ (§4.4.4)", {"case": "d"}),
+    "ebcuf-track": ControllerSpec(Ebcuf, "flatness-based tracking: reference feedforward plus EBCUF feedback",
+                                  {"case": "track"}),
 }  # fmt: skip
 
 

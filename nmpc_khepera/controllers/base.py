@@ -48,6 +48,11 @@ def _coerce_param(key: str, hint: Any, value: Any) -> Any:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
         raise ProblemError(f"{key}: expected an integer, got {value!r}")
+    if typing.get_origin(hint) is tuple:
+        values = value if isinstance(value, (tuple, list)) else (value,)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            raise ProblemError(f"{key}: expected comma-separated numbers, got {value!r}")
+        return tuple(float(v) for v in values)
     return value
 
 

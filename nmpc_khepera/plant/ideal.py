@@ -37,6 +37,11 @@ class IdealPlant:
         self.state = np.asarray(x0, dtype=float).copy()
         return self.state.copy()
 
+    def derivative(self, state: np.ndarray, v: float, omega: float) -> np.ndarray:
+        """ẋ of the continuous model (eq. 1) under the mismatch, for joint integration with a controller."""
+        v, omega = self.mismatch.v_gain * v, omega + self.mismatch.omega_bias
+        return np.array([v * np.cos(state[2]), v * np.sin(state[2]), omega])
+
     def apply(self, command: Command, dt: float) -> np.ndarray:
         """Hold ``command`` for ``dt`` seconds and return the new pose."""
         applied = [self.mismatch.v_gain * command.v, command.omega + self.mismatch.omega_bias]

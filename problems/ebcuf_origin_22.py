@@ -1,0 +1,15 @@
+"""Thesis §7.4 (Tables 10–15): EBCUF case C to the origin from [−2, −2, 0] cm, continuous time."""
+
+from nmpc_khepera.problem import Problem
+from nmpc_khepera.references import Point
+
+PROBLEM = Problem(
+    name="ebcuf_origin_22",
+    description="thesis §7.4, Tables 10-15: EBCUF to the origin from (-20 mm, -20 mm, 0), continuous time, 15 s",
+    reference=Point(x=0.0, y=0.0, heading=0.0),
+    x0=(-0.02, -0.02, 0.0),  # [-2, -2, 0] cm
+    dt=0.01,
+    steps=1500,
+    controller={"Kp": 20.0, "kx_poles": (-4.0, -4.0), "lx_poles": (-4.0, -4.0),  # Table 11 case B
+                "ky_poles": (-4.0, -4.0), "ly_poles": (-4.0, -4.0), "time_base": "continuous"},
+)

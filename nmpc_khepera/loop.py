@@ -98,6 +98,8 @@ def _trajectory(problem, times, states, commands, solve_times, iterations, statu
 #: Tolerances of the adaptive integration in continuous time (Dormand–Prince, like ode45).
 CONTINUOUS_RTOL = 1e-8
 CONTINUOUS_ATOL = 1e-11
+#: A continuous run whose state leaves this box (m, m/s, rad) has diverged: integration stops there.
+DIVERGED_BEYOND = 1e3
 
 
 def _simulate_continuous(problem: Problem, controller, plant, progress: Progress | None) -> Trajectory:
@@ -119,11 +121,17 @@ def _simulate_continuous(problem: Problem, controller, plant, progress: Progress
         v, omega, dz = controller.continuous_dynamics(t, s[:n], s[n:], reference)
         return np.concatenate([plant.derivative(s[:n], v, omega), dz])
 
+    def diverged(t, s):
+        return DIVERGED_BEYOND - np.max(np.abs(s))
+
+    diverged.terminal = True
     started = time.perf_counter()
     solution = solve_ivp(rhs, (0.0, times[-1]), np.concatenate([x0, z0]), method="RK45", t_eval=times,
-                         rtol=CONTINUOUS_RTOL, atol=CONTINUOUS_ATOL)
-    if not solution.success:
-        log.warning("continuous integration failed: %s", solution.message)
+                         rtol=CONTINUOUS_RTOL, atol=CONTINUOUS_ATOL, events=diverged)
+    if not solution.success or solution.status == 1:
+        log.warning("t=%.3f s: continuous integration stopped (%s); the robot is stopped from here",
+                    solution.t[-1] if solution.t.size else 0.0,
+                    "state diverged" if solution.status == 1 else solution.message)
     elapsed = time.perf_counter() - started
     reached = solution.y.shape[1]
     states = np.full((steps + 1, n), np.nan)
@@ -138,6 +146,7 @@ def _simulate_continuous(problem: Problem, controller, plant, progress: Progress
     if reached < steps + 1:  # the integrator stopped early: hold the last state, robot stopped
         states[reached:] = states[reached - 1]
         statuses[reached - 1 :] = Status.FALLBACK.value
+        commands[reached - 1 :] = 0.0
     statuses[steps] = Status.STOPPED.value
     plant.reset(states[-1])
     controller.internal = solution.y[n:, -1].copy()

@@ -165,6 +165,10 @@ class Problem:
         How the plant deviates from the controllers' model.
     controller : dict
         Controller parameters (``controller.<param>``), checked by the controller.
+    tuning : dict
+        ``KEY=VALUE`` settings for particular controllers, by registered name
+        or family prefix (``"ebcuf"`` matches ``ebcuf-a`` … ``ebcuf-track``):
+        applied when that controller runs the problem, before the user's ``--set``.
     solver : dict
         Solver options (``solver.<option>``), passed to the solver.
     """
@@ -184,6 +188,7 @@ class Problem:
     mismatch: Mismatch = field(default_factory=Mismatch)
     controller: dict[str, Any] = field(default_factory=dict)
     solver: dict[str, Any] = field(default_factory=dict)
+    tuning: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.reference, Reference):
@@ -302,7 +307,7 @@ def _settable_keys(obj: Any, prefix: str) -> list[str]:
     """Dotted leaf keys of a dataclass, as ``--set`` takes them."""
     keys = []
     for f in dataclasses.fields(obj):
-        if f.name in ("name", "description"):
+        if f.name in ("name", "description", "tuning"):
             continue
         value = getattr(obj, f.name)
         if f.name in _OPEN_SECTIONS:
@@ -367,8 +372,8 @@ def apply_overrides(problem: Problem, assignments: Iterable[str]) -> Problem:
             if not isinstance(node, dict):
                 raise ProblemError(f"--set: {key!r} conflicts with another assignment")
         node[parts[-1]] = text
-    if "name" in tree or "description" in tree:
-        raise UnknownNameError("--set: 'name' and 'description' cannot be overridden")
+    if {"name", "description", "tuning"} & set(tree):
+        raise UnknownNameError("--set: 'name', 'description' and 'tuning' cannot be overridden")
     reference_tree = tree.get("reference")
     if isinstance(reference_tree, dict) and "kind" in reference_tree:
         # A new kind of reference starts from that kind's defaults; its other keys then apply.
@@ -396,7 +401,7 @@ def describe(problem: Problem) -> list[tuple[str, str]]:
     rows += [(f"reference.{k}", fmt(v)) for k, v in problem.reference.params().items()]
     for f in dataclasses.fields(problem):
         value = getattr(problem, f.name)
-        if f.name in ("name", "description", "reference"):
+        if f.name in ("name", "description", "reference", "tuning"):
             continue
         if dataclasses.is_dataclass(value):
             rows += [(f"{f.name}.{sub.name}", fmt(getattr(value, sub.name))) for sub in dataclasses.fields(value)]

@@ -10,6 +10,7 @@ PROBLEM = Problem(
     x0=(0.0, 0.0, 0.0),
     dt=0.16,  # Ts = 160 ms
     steps=250,  # 40 s
-    controller={"Kp": 5.0, "kx_poles": (-2.0, -2.0), "lx_poles": (-2.0, -2.0),  # §9.1: only poles near -2…-3 worked
-                "ky_poles": (-2.0, -2.0), "ly_poles": (-2.0, -2.0), "time_base": "sampled"},
+    # §9.1: only poles near -2…-3 worked in the experiments; Kp·Ts = 0.8 keeps the heading loop stable.
+    tuning={"ebcuf": ("controller.Kp=5", "controller.kx_poles=-2,-2", "controller.lx_poles=-2,-2",
+                      "controller.ky_poles=-2,-2", "controller.ly_poles=-2,-2", "controller.time_base=sampled")},
 )

@@ -10,6 +10,6 @@ PROBLEM = Problem(
     x0=(-0.02, -0.01, 0.0),  # [-2, -1, 0] cm
     dt=0.01,  # recording interval; the integration is adaptive
     steps=1500,  # 15 s
-    controller={"Kp": 20.0, "kx_poles": (-2.0, -2.0), "lx_poles": (-2.0, -2.0),  # Table 8
-                "ky_poles": (-4.0, -4.0), "ly_poles": (-4.0, -4.0), "time_base": "continuous"},
+    tuning={"ebcuf": ("controller.Kp=20", "controller.kx_poles=-2,-2", "controller.lx_poles=-2,-2",  # Table 8
+                      "controller.ky_poles=-4,-4", "controller.ly_poles=-4,-4", "controller.time_base=continuous")},
 )

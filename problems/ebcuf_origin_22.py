@@ -10,6 +10,6 @@ PROBLEM = Problem(
     x0=(-0.02, -0.02, 0.0),  # [-2, -2, 0] cm
     dt=0.01,
     steps=1500,
-    controller={"Kp": 20.0, "kx_poles": (-4.0, -4.0), "lx_poles": (-4.0, -4.0),  # Table 11 case B
-                "ky_poles": (-4.0, -4.0), "ly_poles": (-4.0, -4.0), "time_base": "continuous"},
+    tuning={"ebcuf": ("controller.Kp=20", "controller.kx_poles=-4,-4", "controller.lx_poles=-4,-4",  # Table 11 B
+                      "controller.ky_poles=-4,-4", "controller.ly_poles=-4,-4", "controller.time_base=continuous")},
 )

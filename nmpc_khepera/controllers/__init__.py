@@ -106,8 +106,12 @@ def lookup(name: str) -> ControllerSpec:
 
 
 def configure(problem: Problem, name: str, overrides: Iterable[str] = ()) -> Problem:
-    """``problem`` as controller ``name`` runs it: its defaults, then the user's overrides."""
-    overrides = list(overrides)
+    """``problem`` as controller ``name`` runs it: the controller's defaults, the problem's tuning for it,
+    then the user's overrides."""
+    lookup(name)
+    tuning = [a for key, values in problem.tuning.items() if name == key or name.startswith(f"{key}-")
+              for a in values]
+    overrides = [*tuning, *overrides]
     user = dict(a.partition("=")[::2] for a in overrides)
     user = {key.strip(): value for key, value in user.items()}
     # One application: the user's settings come later and win, and cross-field checks see both.

@@ -94,6 +94,11 @@ class EbcufParams:
         and the reference's velocity for ``track``.
     time_base : TimeBase
         ``continuous`` or ``sampled``.
+    heading_deadband : float
+        Below this estimated speed (m/s) θ̂ is not defined well enough to steer
+        by: the Kp term is off. Without it θ̂ = atan2(ẏ̂, ẋ̂) of a vanishing
+        velocity spins, and ω chatters at up to Kp·π (the thesis's "noise near
+        the goal").
     """
 
     case: EbcufCase = EbcufCase.C
@@ -104,6 +109,7 @@ class EbcufParams:
     ly_poles: tuple[float, ...] = (-4.0, -4.0)
     estimator0: tuple[float, ...] = ()
     time_base: TimeBase = TimeBase.CONTINUOUS
+    heading_deadband: float = 1e-4
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.Kp) and self.Kp >= 0):
@@ -113,6 +119,8 @@ class EbcufParams:
             if len(poles) != 2 or not all(math.isfinite(p) and p < 0 for p in poles):
                 raise ValueError(f"controller.{name}: expected 2 negative real poles, got {getattr(self, name)}")
             object.__setattr__(self, name, poles)
+        if not (math.isfinite(self.heading_deadband) and self.heading_deadband >= 0):
+            raise ValueError(f"controller.heading_deadband: must be ≥ 0 m/s, got {self.heading_deadband}")
         if len(self.estimator0) not in (0, 4):
             raise ValueError(f"controller.estimator0: expected 4 numbers x̂,ẋ̂,ŷ,ẏ̂ (m, m/s), got {self.estimator0}")
 
@@ -175,7 +183,8 @@ class Ebcuf(Controller):
         accel = [float(ff[i] + self._K[i] @ (targets[i] - chains[i])) for i in range(2)]
         dx_hat, dy_hat = chains[0][1], chains[1][1]
         theta_hat, v, omega_flat = (float(o[0]) for o in self._to_unicycle(dx_hat, dy_hat, accel[0], accel[1]))
-        heading_term = self.params.Kp * float(wrap_angle(theta_hat - x[2]))
+        steering = v >= self.params.heading_deadband
+        heading_term = self.params.Kp * float(wrap_angle(theta_hat - x[2])) if steering else 0.0
         case = self.params.case
         if case is EbcufCase.A:
             omega = omega_flat

@@ -1,0 +1,1 @@
+"""Position estimation: synthetic camera, detectors, calibration and Kalman filters."""

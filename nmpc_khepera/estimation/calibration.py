@@ -1,0 +1,141 @@
+"""Pixel → floor-plane calibration, with undistortion and the robot plate's parallax.
+
+A homography maps undistorted pixels to floor coordinates (``cv2.findHomography``
+from ≥ 4 known floor points). The robot's top plate is 30 mm above the floor,
+so a point seen on the plate is not where its floor-plane back-projection lands:
+with the camera centre C, a pixel whose ray meets the floor at p lies at height
+h on the same ray at C_xy + (p − C_xy)·(C_z − h)/C_z. C comes from the intrinsics
+and the homography (H⁻¹ ∝ K [r₁ r₂ t]), or is given.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import ProblemError
+
+
+def _array(value, shape=None) -> np.ndarray | None:
+    if value is None:
+        return None
+    array = np.asarray(value, dtype=float)
+    return array.reshape(shape) if shape else array
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Maps pixels to world coordinates on the floor or on a plane above it.
+
+    Parameters
+    ----------
+    homography : ndarray (3, 3)
+        Undistorted pixel → floor (x, y) in m.
+    camera_matrix, distortion : ndarray, optional
+        Intrinsics; with them pixels are undistorted first.
+    camera_position : ndarray (3,), optional
+        Camera centre in world coordinates (m); needed for the parallax correction.
+    plate_height : float
+        Height of the plane the detectors measure in (the robot's top plate), m.
+    """
+
+    homography: np.ndarray
+    camera_matrix: np.ndarray | None = None
+    distortion: np.ndarray | None = None
+    camera_position: np.ndarray | None = None
+    plate_height: float = 0.030
+
+    def undistort(self, pixels) -> np.ndarray:
+        """Undistorted pixel coordinates (N, 2)."""
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        if self.camera_matrix is None or self.distortion is None:
+            return pixels.reshape(-1, 2)
+        return cv2.undistortPoints(pixels, self.camera_matrix, self.distortion, P=self.camera_matrix).reshape(-1, 2)
+
+    def to_floor(self, pixels) -> np.ndarray:
+        """Floor coordinates (N, 2) of pixels."""
+        undistorted = self.undistort(pixels).reshape(-1, 1, 2)
+        return cv2.perspectiveTransform(undistorted, self.homography).reshape(-1, 2)
+
+    def to_plane(self, pixels, height: float | None = None) -> np.ndarray:
+        """World (x, y) of pixels seen on the plane z = ``height`` (default: the plate), parallax corrected."""
+        height = self.plate_height if height is None else height
+        floor = self.to_floor(pixels)
+        if height == 0 or self.camera_position is None:
+            return floor
+        C = self.camera_position
+        return C[:2] + (floor - C[:2]) * (C[2] - height) / C[2]
+
+    def pixels_per_metre(self, pixel, height: float | None = None) -> float:
+        """Local image scale at ``pixel`` for lengths on the plane z = ``height``, px/m."""
+        pixel = np.asarray(pixel, dtype=float).reshape(2)
+        offsets = np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]])
+        world = self.to_plane(pixel + offsets, height)
+        return float(5.0 / np.mean([np.linalg.norm(world[1] - world[0]), np.linalg.norm(world[2] - world[0])]))
+
+    @classmethod
+    def from_points(cls, pixels, world, camera_matrix=None, distortion=None, camera_position=None,
+                    plate_height: float = 0.030) -> "Calibration":
+        """Fit the homography to ≥ 4 floor points; derive the camera centre from K when not given."""
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        world = np.asarray(world, dtype=np.float64).reshape(-1, 2)
+        if len(pixels) < 4 or len(pixels) != len(world):
+            raise ProblemError(f"calibration: need ≥ 4 matching pixel/world points, got {len(pixels)} and {len(world)}")
+        K, dist = _array(camera_matrix, (3, 3)), _array(distortion)
+        partial = cls(np.eye(3), K, dist)
+        H, _ = cv2.findHomography(partial.undistort(pixels), world, method=0)
+        if H is None:
+            raise ProblemError("calibration: the points are degenerate (collinear?); use ≥ 4 spread-out points")
+        position = _array(camera_position, (3,))
+        if position is None and K is not None:
+            position = camera_centre(H, K)
+        return cls(H, K, dist, position, plate_height)
+
+    def save(self, path: Path) -> None:
+        """Write the calibration as JSON."""
+        data = {"homography": self.homography.tolist(), "plate_height": self.plate_height}
+        for name in ("camera_matrix", "distortion", "camera_position"):
+            value = getattr(self, name)
+            data[name] = None if value is None else np.asarray(value).tolist()
+        Path(path).write_text(json.dumps(data, indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> "Calibration":
+        """Read a file written by :meth:`save`."""
+        try:
+            data = json.loads(Path(path).read_text())
+            return cls(_array(data["homography"], (3, 3)), _array(data.get("camera_matrix"), (3, 3)),
+                       _array(data.get("distortion")), _array(data.get("camera_position"), (3,)),
+                       float(data.get("plate_height", 0.030)))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ProblemError(f"calibration: cannot read {path}: {exc}") from None
+
+
+def camera_centre(homography: np.ndarray, camera_matrix: np.ndarray) -> np.ndarray:
+    """The camera centre (world, m) from the floor homography and the intrinsics.
+
+    The floor → pixel map is H⁻¹ ∝ K [r₁ r₂ t]; with R completed and orthonormalised,
+    the centre is −Rᵀ t, on the side of the floor where the camera looks down.
+    """
+    M = np.linalg.solve(camera_matrix, np.linalg.inv(homography))
+    for sign in (1.0, -1.0):  # H is known up to scale: keep the solution above the floor
+        scale = sign / np.linalg.norm(M[:, 0])
+        r1, r2, t = scale * M[:, 0], scale * M[:, 1], scale * M[:, 2]
+        U, _, Vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+        centre = -(U @ Vt).T @ t
+        if centre[2] > 0:
+            return centre
+    raise ProblemError("calibration: the homography puts the camera below the floor")
+
+
+def from_camera_model(model, plate_height: float = 0.030) -> Calibration:
+    """The exact calibration of a :class:`~nmpc_khepera.estimation.camera.CameraModel` (for tests and demos)."""
+    grid = np.array([[x, y] for x in np.linspace(-0.3, 0.3, 5) for y in np.linspace(-0.2, 0.2, 5)])
+    world = grid + np.asarray(model.centre)
+    pixels = model.project(np.column_stack([world, np.zeros(len(world))]))
+    return Calibration.from_points(pixels, world, model.camera_matrix, model.dist_coeffs, model.position,
+                                   plate_height)

@@ -1,0 +1,285 @@
+"""Robot detectors: a frame in, a pose measurement or "no measurement, because …" out.
+
+* ``thesis`` (§5): threshold; centre of mass of the white pixels in three
+  passes (every 5th pixel of the whole image, every 3rd pixel in a window,
+  every pixel in a smaller window); heading from the two black dots, split by
+  a vertical line through the centre (a horizontal one when both dots sit
+  near it), the bigger dot marking the front. One change from the thesis: the
+  last pass counts the dark dot pixels inside the disc as well, because
+  leaving the dots out biases the centre towards the smaller dot by about
+  0.4 mm.
+* ``blobs``: OpenCV connected components; the body is the component of the
+  expected size, the dots are its holes; intensity-weighted (sub-pixel)
+  centroids.
+* ``aruco``: an ArUco marker on the plate, found by ``cv2.aruco.ArucoDetector``.
+
+Pixels become world coordinates through a :class:`Calibration`, in the plane
+of the robot's top plate. A detector never raises for a bad frame.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..model import BODY_DIAMETER_M
+from .calibration import Calibration
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """A measured pose (m, m, rad) with a quality figure in [0, 1]."""
+
+    x: float
+    y: float
+    theta: float
+    quality: float
+    pixel: tuple[float, float]
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(x, y, θ)."""
+        return np.array([self.x, self.y, self.theta])
+
+
+@dataclass(frozen=True)
+class NoMeasurement:
+    """A frame that gave no pose, and why."""
+
+    reason: str
+
+
+Detection = Measurement | NoMeasurement
+
+
+class DetectorKind(enum.Enum):
+    """The detectors by name."""
+
+    THESIS = "thesis"
+    BLOBS = "blobs"
+    ARUCO = "aruco"
+
+
+def validate_frame(frame) -> np.ndarray | NoMeasurement:
+    """A 2-D uint8 grey image, or the reason the frame cannot be used (colour frames are converted)."""
+    if not isinstance(frame, np.ndarray):
+        return NoMeasurement(f"frame: expected a numpy array, got {type(frame).__name__}")
+    if frame.ndim == 3 and frame.shape[2] in (3, 4) and frame.dtype == np.uint8:
+        frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY if frame.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if frame.ndim != 2:
+        return NoMeasurement(f"frame: expected H×W (grey) or H×W×3 (colour), got shape {frame.shape}")
+    if frame.dtype != np.uint8:
+        return NoMeasurement(f"frame: expected dtype uint8, got {frame.dtype}")
+    if min(frame.shape) < 16:
+        return NoMeasurement(f"frame: too small ({frame.shape[1]}×{frame.shape[0]} px)")
+    return frame
+
+
+class Detector:
+    """Base: frame validation, the robot's expected size in pixels, and the safety net."""
+
+    kind: DetectorKind
+
+    def __init__(self, calibration: Calibration, threshold: int = 0, diameter: float = BODY_DIAMETER_M) -> None:
+        self.calibration = calibration
+        self.threshold = threshold  # 0: Otsu's threshold on each frame
+        self.diameter = diameter
+
+    def radius_px(self, pixel) -> float:
+        """The robot's expected radius in pixels near ``pixel``."""
+        return self.diameter / 2 * self.calibration.pixels_per_metre(pixel)
+
+    def binarise(self, frame: np.ndarray) -> np.ndarray:
+        """White (robot) pixels as a boolean mask."""
+        if self.threshold:
+            return frame > self.threshold
+        level, _ = cv2.threshold(frame, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        return frame > level
+
+    def detect(self, frame) -> Detection:
+        """The robot's pose in ``frame``, or why there is none. Never raises."""
+        checked = validate_frame(frame)
+        if isinstance(checked, NoMeasurement):
+            return checked
+        if int(checked.max()) - int(checked.min()) < 40:
+            return NoMeasurement("frame: no contrast (blank, all black or all white)")
+        try:
+            return self._detect(checked)
+        except (cv2.error, ValueError, ZeroDivisionError, FloatingPointError) as exc:
+            log.warning("%s detector failed on a frame: %s", self.kind.value, exc)
+            return NoMeasurement(f"{self.kind.value}: {type(exc).__name__}: {exc}")
+
+    def _detect(self, frame: np.ndarray) -> Detection:
+        raise NotImplementedError
+
+    def _pose(self, centre_px, front_px, back_px, quality: float) -> Measurement:
+        world = self.calibration.to_plane(np.array([centre_px, front_px, back_px]))
+        heading = world[1] - world[2]
+        return Measurement(float(world[0, 0]), float(world[0, 1]), math.atan2(heading[1], heading[0]),
+                           float(np.clip(quality, 0.0, 1.0)), (float(centre_px[0]), float(centre_px[1])))
+
+
+def _centroid(mask: np.ndarray, origin=(0, 0), stride: int = 1) -> tuple[np.ndarray, int]:
+    rows, cols = np.nonzero(mask)
+    if rows.size == 0:
+        return np.array([np.nan, np.nan]), 0
+    return np.array([origin[0] + stride * cols.mean(), origin[1] + stride * rows.mean()]), rows.size
+
+
+def _window(shape, centre, half: float) -> tuple[slice, slice, bool]:
+    """Rows and columns of a square window, and whether it was cut by the image border."""
+    x0, y0 = int(math.floor(centre[0] - half)), int(math.floor(centre[1] - half))
+    x1, y1 = int(math.ceil(centre[0] + half)) + 1, int(math.ceil(centre[1] + half)) + 1
+    cut = x0 < 0 or y0 < 0 or x1 > shape[1] or y1 > shape[0]
+    return slice(max(y0, 0), min(y1, shape[0])), slice(max(x0, 0), min(x1, shape[1])), cut
+
+
+class ThesisDetector(Detector):
+    """The §5 algorithm, vectorised with numpy."""
+
+    kind = DetectorKind.THESIS
+
+    def _detect(self, frame: np.ndarray) -> Detection:
+        white = self.binarise(frame)
+        # Pass 1: every 5th pixel of the whole image.
+        c1, n1 = _centroid(white[::5, ::5], stride=5)
+        if n1 == 0:
+            return NoMeasurement("thesis: no white pixels")
+        radius = self.radius_px(c1)
+        # Pass 2: every 3rd pixel in a window around it.
+        rows, cols, _ = _window(frame.shape, c1, 1.6 * radius)
+        c2, n2 = _centroid(white[rows, cols][::3, ::3], (cols.start, rows.start), 3)
+        if n2 == 0:
+            return NoMeasurement("thesis: the white area is scattered (no robot in the window)")
+        # Pass 3: every pixel in a smaller window; the dots inside the disc count as the disc.
+        rows, cols, cut = _window(frame.shape, c2, 1.25 * radius)
+        if cut:
+            return NoMeasurement("thesis: the robot is at the image border (partly out of view)")
+        sub = white[rows, cols]
+        yy, xx = np.mgrid[rows, cols]
+        inside = (xx - c2[0]) ** 2 + (yy - c2[1]) ** 2 <= (0.8 * radius) ** 2
+        dark = inside & ~sub
+        c3, area = _centroid(sub | dark, (cols.start, rows.start))
+        expected = math.pi * radius**2
+        if not 0.6 * expected <= area <= 1.4 * expected:
+            return NoMeasurement(f"thesis: white area {area} px is not a robot ({expected:.0f} px expected)")
+        # Heading: the dark pixels left and right of a vertical line (or above and below a horizontal one).
+        dy, dx = np.nonzero(dark)
+        points = np.column_stack([dx + cols.start, dy + rows.start]).astype(float)
+        halves = self._split(points, c3, axis=0)
+        # Both centres of mass close to the vertical line: the dots lie along it, split horizontally.
+        if halves is None or min(len(h) for h in halves) == 0 or all(
+                abs(h[:, 0].mean() - c3[0]) < 0.25 * radius for h in halves):
+            halves = self._split(points, c3, axis=1)
+        if halves is None or min(len(h) for h in halves) == 0:
+            return NoMeasurement("thesis: found fewer than two dots (one hidden?)")
+        big, small = sorted(halves, key=len, reverse=True)
+        if len(big) < 1.3 * len(small):
+            return NoMeasurement("thesis: the two dots look the same size: heading ambiguous")
+        quality = 1.0 - abs(area - expected) / expected
+        return self._pose(c3, big.mean(axis=0), small.mean(axis=0), quality)
+
+    @staticmethod
+    def _split(points: np.ndarray, centre, axis: int):
+        if len(points) == 0:
+            return None
+        below = points[:, axis] < centre[axis]
+        return points[below], points[~below]
+
+
+class BlobDetector(Detector):
+    """Connected components with intensity-weighted, sub-pixel centroids."""
+
+    kind = DetectorKind.BLOBS
+
+    def _detect(self, frame: np.ndarray) -> Detection:
+        white = self.binarise(frame).astype(np.uint8)
+        count, labels, stats, centroids = cv2.connectedComponentsWithStats(white, connectivity=8)
+        if count <= 1:
+            return NoMeasurement("blobs: no white component")
+        radius = self.radius_px(centroids[1:][np.argmax(stats[1:, cv2.CC_STAT_AREA])])
+        expected = math.pi * radius**2
+        areas = stats[1:, cv2.CC_STAT_AREA]
+        best = 1 + int(np.argmin(np.abs(areas - 0.9 * expected)))
+        x, y, w, h, area = stats[best]
+        if x == 0 or y == 0 or x + w >= frame.shape[1] or y + h >= frame.shape[0]:
+            return NoMeasurement("blobs: the robot touches the image border (partly out of view)")
+        if not 0.5 * expected <= area <= 1.3 * expected:
+            return NoMeasurement(f"blobs: no component of the robot's size ({expected:.0f} px expected)")
+        body = (labels[y : y + h, x : x + w] == best).astype(np.uint8)
+        # Holes of the body are the dots: dark components that do not touch the box's border.
+        n_holes, hole_labels, hole_stats, _ = cv2.connectedComponentsWithStats(1 - body, connectivity=4)
+        holes = [i for i in range(1, n_holes) if hole_stats[i, cv2.CC_STAT_LEFT] > 0
+                 and hole_stats[i, cv2.CC_STAT_TOP] > 0
+                 and hole_stats[i, cv2.CC_STAT_LEFT] + hole_stats[i, cv2.CC_STAT_WIDTH] < w
+                 and hole_stats[i, cv2.CC_STAT_TOP] + hole_stats[i, cv2.CC_STAT_HEIGHT] < h]
+        if len(holes) < 2:
+            return NoMeasurement("blobs: found fewer than two dots (one hidden?)")
+        holes = sorted(holes, key=lambda i: hole_stats[i, cv2.CC_STAT_AREA], reverse=True)[:2]
+        if hole_stats[holes[0], cv2.CC_STAT_AREA] < 1.3 * hole_stats[holes[1], cv2.CC_STAT_AREA]:
+            return NoMeasurement("blobs: the two dots look the same size: heading ambiguous")
+        grey = frame[y : y + h, x : x + w].astype(float)
+        filled = body.copy()
+        for i in holes:
+            filled[hole_labels == i] = 1
+        # Sub-pixel: weight the filled disc by a one-pixel dilation's grey levels above the floor.
+        ring = cv2.dilate(filled, np.ones((3, 3), np.uint8)).astype(bool)
+        floor = np.median(frame[frame < np.percentile(frame, 50)]) if frame.size else 0.0
+        weights = np.where(filled.astype(bool), 1.0, np.clip((grey - floor) / (grey[body.astype(bool)].mean() - floor),
+                                                             0, 1)) * ring
+        yy, xx = np.mgrid[0:h, 0:w]
+        centre = np.array([x + (weights * xx).sum() / weights.sum(), y + (weights * yy).sum() / weights.sum()])
+        dots = []
+        for i in holes:
+            region = cv2.dilate((hole_labels == i).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            darkness = np.clip(grey.max() - grey, 0, None) * region
+            dots.append(np.array([x + (darkness * xx).sum() / darkness.sum(), y + (darkness * yy).sum() / darkness.sum()]))
+        quality = 1.0 - abs(area + sum(hole_stats[i, cv2.CC_STAT_AREA] for i in holes) - expected) / expected
+        return self._pose(centre, dots[0], dots[1], quality)
+
+
+class ArucoDetector(Detector):
+    """An ArUco marker (DICT_4X4_50) on the plate: centre and heading from its corners."""
+
+    kind = DetectorKind.ARUCO
+
+    def __init__(self, calibration: Calibration, marker_id: int = 7, **kwargs) -> None:
+        super().__init__(calibration, **kwargs)
+        self.marker_id = marker_id
+        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+        parameters = cv2.aruco.DetectorParameters()
+        parameters.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self._detector = cv2.aruco.ArucoDetector(dictionary, parameters)
+
+    def _detect(self, frame: np.ndarray) -> Detection:
+        corners, ids, _ = self._detector.detectMarkers(frame)
+        if ids is None or self.marker_id not in ids.ravel():
+            return NoMeasurement(f"aruco: marker {self.marker_id} not found")
+        quad = corners[list(ids.ravel()).index(self.marker_id)].reshape(4, 2).astype(float)
+        world = self.calibration.to_plane(quad)
+        centre_world = world.mean(axis=0)
+        # Corner 0 → 1 is the marker's top edge, drawn along the robot's heading.
+        edge = (world[1] - world[0]) + (world[2] - world[3])
+        centre_px = quad.mean(axis=0)
+        side = np.linalg.norm(world[1] - world[0])
+        return Measurement(float(centre_world[0]), float(centre_world[1]), math.atan2(edge[1], edge[0]),
+                           float(np.clip(side / 0.036, 0, 1)), (float(centre_px[0]), float(centre_px[1])))
+
+
+DETECTORS: dict[DetectorKind, type[Detector]] = {
+    DetectorKind.THESIS: ThesisDetector,
+    DetectorKind.BLOBS: BlobDetector,
+    DetectorKind.ARUCO: ArucoDetector,
+}
+
+
+def make_detector(kind: str | DetectorKind, calibration: Calibration, **kwargs) -> Detector:
+    """A detector by name: ``thesis``, ``blobs`` or ``aruco``."""
+    return DETECTORS[DetectorKind(kind)](calibration, **kwargs)

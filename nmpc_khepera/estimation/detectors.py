@@ -231,7 +231,8 @@ class BlobDetector(Detector):
             filled[hole_labels == i] = 1
         # Sub-pixel: weight the filled disc by a one-pixel dilation's grey levels above the floor.
         ring = cv2.dilate(filled, np.ones((3, 3), np.uint8)).astype(bool)
-        floor = np.median(frame[frame < np.percentile(frame, 50)]) if frame.size else 0.0
+        outside = ~cv2.dilate(filled, np.ones((5, 5), np.uint8)).astype(bool)
+        floor = float(np.median(grey[outside])) if outside.any() else float(grey.min())
         weights = np.where(filled.astype(bool), 1.0, np.clip((grey - floor) / (grey[body.astype(bool)].mean() - floor),
                                                              0, 1)) * ring
         yy, xx = np.mgrid[0:h, 0:w]

@@ -1,0 +1,165 @@
+"""Kalman filters on the pose (x, y, θ): ``update(t, measurement | None, command) -> Estimate``.
+
+* :class:`PoseEkf`: an extended Kalman filter whose prediction is the exact
+  unicycle step (the CasADi arcs map and its Jacobian) from the applied (v, ω)
+  over the elapsed time, with angle-wrapped residuals, Mahalanobis gating of
+  outliers, prediction-only steps on missing frames, and a ``stale`` flag
+  after ``stale_after`` seconds without an accepted measurement.
+* :class:`LinearKf`: the thesis's plain linear filter, a random walk per
+  coordinate that ignores the inputs.
+
+The heading estimate is kept continuous (not wrapped), so it never jumps by 2π.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..command import Command
+from ..fastcall import FastFunction
+from ..model import AXLE_LENGTH_M, Discretisation, UnicycleModel, wrap_angle
+
+#: χ² quantile with 3 degrees of freedom at 99.9 %: innovations beyond it are outliers.
+GATE_3DOF_999 = 16.266
+
+
+@dataclass(frozen=True)
+class KalmanSettings:
+    """Noise levels (standard deviations) and gating of the pose filters.
+
+    Parameters
+    ----------
+    position_sigma, heading_sigma : float
+        Measurement noise, m and rad.
+    speed_sigma, turn_sigma : float
+        Process noise on the applied v (m/s) and ω (rad/s): input noise.
+    drift_sigma : float
+        Extra random walk of the position, m/√s (slip, unmodelled motion).
+    gate : float
+        Mahalanobis-squared threshold; 0 disables gating.
+    stale_after : float
+        Seconds without an accepted measurement after which the estimate is stale.
+    """
+
+    position_sigma: float = 0.5e-3
+    heading_sigma: float = 0.02
+    speed_sigma: float = 0.005
+    turn_sigma: float = 0.05
+    drift_sigma: float = 0.002
+    gate: float = GATE_3DOF_999
+    stale_after: float = 0.5
+
+    @property
+    def R(self) -> np.ndarray:
+        """Measurement covariance."""
+        return np.diag([self.position_sigma**2, self.position_sigma**2, self.heading_sigma**2])
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A filtered pose, its covariance, and what the last update did."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    stale: bool
+    accepted: bool  # the measurement of this update was used
+    rejected: bool  # a measurement arrived and was gated out
+
+
+class _PoseFilter:
+    def __init__(self, settings: KalmanSettings | None = None) -> None:
+        self.settings = settings or KalmanSettings()
+        self.pose: np.ndarray | None = None
+        self.P = np.eye(3)
+        self._t: float | None = None
+        self._t_measured: float | None = None
+
+    def reset(self, pose=None, covariance=None) -> None:
+        """Start from ``pose`` (or from the first measurement when None)."""
+        self.pose = None if pose is None else np.asarray(pose, dtype=float).copy()
+        self.P = np.eye(3) * 1e-4 if covariance is None else np.asarray(covariance, dtype=float)
+        self._t = self._t_measured = None
+
+    def predict(self, command: Command | None, dt: float) -> None:
+        raise NotImplementedError
+
+    def update(self, t: float, measurement, command: Command | None = None) -> Estimate | None:
+        """Predict to time t with the applied command, then correct with ``measurement`` (or not).
+
+        ``measurement`` is a pose (x, y, θ), an object with ``.pose``, or None
+        (a missing frame). Returns None until the first measurement arrives.
+        """
+        z = None if measurement is None else np.asarray(getattr(measurement, "pose", measurement), dtype=float)
+        if z is not None and not np.all(np.isfinite(z)):
+            z = None
+        if self.pose is None:
+            if z is None:
+                return None
+            self.pose, self._t = z.copy(), t
+            self.P = self.settings.R.copy()
+            self._t_measured = t
+            return Estimate(self.pose.copy(), self.P.copy(), False, True, False)
+        dt = max(t - (self._t if self._t is not None else t), 0.0)
+        self.predict(command, dt)
+        self._t = t
+        accepted = rejected = False
+        if z is not None:
+            innovation = z - self.pose
+            innovation[2] = wrap_angle(innovation[2])
+            S = self.P + self.settings.R
+            distance = float(innovation @ np.linalg.solve(S, innovation))
+            if self.settings.gate and distance > self.settings.gate:
+                rejected = True
+            else:
+                K = self.P @ np.linalg.inv(S)
+                self.pose = self.pose + K @ innovation
+                self.P = (np.eye(3) - K) @ self.P
+                self.P = (self.P + self.P.T) / 2
+                accepted = True
+                self._t_measured = t
+        stale = self._t_measured is None or t - self._t_measured > self.settings.stale_after
+        return Estimate(self.pose.copy(), self.P.copy(), stale, accepted, rejected)
+
+
+class PoseEkf(_PoseFilter):
+    """Extended Kalman filter with the unicycle's exact (arcs) prediction."""
+
+    def __init__(self, settings: KalmanSettings | None = None, axle_length: float = AXLE_LENGTH_M) -> None:
+        super().__init__(settings)
+        model = UnicycleModel(axle_length)
+        self._step = FastFunction(model.step(Discretisation.ARCS))
+        x, u, h = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h")
+        A, B = model.jacobians(Discretisation.ARCS)(x, u, h)
+        self._jacobians = FastFunction(ca.Function("ekf_jacobians", [x, u, h], [ca.densify(A), ca.densify(B)]))
+
+    def predict(self, command: Command | None, dt: float) -> None:
+        if dt <= 0:
+            return
+        u = np.zeros(2) if command is None else np.array([command.v, command.omega])
+        A, B = (m.reshape(3, -1, order="F").copy() for m in self._jacobians(self.pose, u, dt))
+        self.pose = self._step(self.pose, u, dt)[0].copy()
+        s = self.settings
+        Qu = np.diag([s.speed_sigma**2, s.turn_sigma**2])
+        drift = np.diag([s.drift_sigma**2, s.drift_sigma**2, 0.0]) * dt
+        self.P = A @ self.P @ A.T + B @ Qu @ B.T + drift
+
+
+class LinearKf(_PoseFilter):
+    """The thesis's linear filter: each coordinate a random walk, the inputs ignored."""
+
+    def predict(self, command: Command | None, dt: float) -> None:
+        s = self.settings
+        rate = max(s.speed_sigma, s.drift_sigma)
+        self.P = self.P + np.diag([rate**2, rate**2, s.turn_sigma**2]) * max(dt, 0.0)
+
+
+def heading_continuity(headings) -> float:
+    """The largest step between consecutive headings, rad (2π jumps would show here)."""
+    headings = np.asarray(headings, dtype=float)
+    return float(np.max(np.abs(np.diff(headings)))) if headings.size > 1 else 0.0
+
+
+__all__ = ["Estimate", "KalmanSettings", "LinearKf", "PoseEkf", "heading_continuity"]

@@ -87,10 +87,12 @@ class Detector:
 
     kind: DetectorKind
 
-    def __init__(self, calibration: Calibration, threshold: int = 0, diameter: float = BODY_DIAMETER_M) -> None:
+    def __init__(self, calibration: Calibration, threshold: int = 0, diameter: float = BODY_DIAMETER_M,
+                 dot_offset: float = 0.013) -> None:
         self.calibration = calibration
         self.threshold = threshold  # 0: Otsu's threshold on each frame
         self.diameter = diameter
+        self.dot_offset = dot_offset  # distance of each dot from the centre, m
 
     def radius_px(self, pixel) -> float:
         """The robot's expected radius in pixels near ``pixel``."""
@@ -183,6 +185,12 @@ class ThesisDetector(Detector):
         big, small = sorted(halves, key=len, reverse=True)
         if len(big) < 1.3 * len(small):
             return NoMeasurement("thesis: the two dots look the same size: heading ambiguous")
+        # Two real dots sit on opposite sides of the centre, each about dot_offset from it; halves of one
+        # dot cut by the line do not.
+        offset_px = self.dot_offset / (self.diameter / 2) * radius
+        a, b = big.mean(axis=0) - c3, small.mean(axis=0) - c3
+        if a @ b >= 0 or not all(0.5 * offset_px <= np.hypot(*d) <= 1.6 * offset_px for d in (a, b)):
+            return NoMeasurement("thesis: found fewer than two dots (one hidden?)")
         quality = 1.0 - abs(area - expected) / expected
         return self._pose(c3, big.mean(axis=0), small.mean(axis=0), quality)
 

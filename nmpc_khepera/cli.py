@@ -16,6 +16,8 @@ signal.signal(signal.SIGINT, lambda *_: sys.exit(130))
 import argparse  # noqa: E402
 import dataclasses
 import json  # noqa: E402
+
+import numpy as np  # noqa: E402
 import logging  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -116,6 +118,20 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--horizons", default="10,20,50", metavar="N,N,...", help="horizons Np (default 10,20,50)")
     bench.add_argument("--steps", type=int, default=300, help="closed-loop steps per solver (default 300)")
     bench.add_argument("--no-c-main", action="store_true", help="skip building and running the C main")
+
+    vision = commands.add_parser("vision-demo", help="run every detector on rendered frames; annotated PNGs and a table")
+    vision.add_argument("--out", metavar="DIR", type=Path, default=Path("out") / "vision", help="default out/vision")
+    vision.add_argument("--poses", type=int, default=12, help="poses per detector (default 12)")
+    vision.add_argument("--seed", type=int, default=0)
+    vision.add_argument("--resolution", default="640x480", metavar="WxH", help="default 640x480")
+    vision.add_argument("--noise", type=float, default=5.0, help="pixel noise σ, grey levels (default 5)")
+
+    calibrate = commands.add_parser("calibrate", help="pixel-to-floor calibration from marked points in an image")
+    calibrate.add_argument("--image", type=Path, required=True, help="image of the floor with the marked points")
+    calibrate.add_argument("--points", type=Path, required=True,
+                           help='JSON: {"pixels": [[u, v], ...], "world": [[x, y], ...] (m), optional '
+                                '"camera_matrix", "distortion", "camera_position", "plate_height"}')
+    calibrate.add_argument("--out", type=Path, required=True, metavar="FILE", help="calibration JSON to write")
 
     demo = commands.add_parser("demo", help="the main job: every controller on the thesis scenarios")
     demo.add_argument("--out", metavar="DIR", type=Path, default=Path("out"), help="output directory (default out)")
@@ -270,6 +286,51 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_vision_demo(args: argparse.Namespace) -> int:
+    from .estimation.vision_demo import run_vision_demo
+
+    try:
+        width, height = (int(v) for v in args.resolution.lower().split("x"))
+    except ValueError:
+        raise ProblemError(f"--resolution: expected WxH such as 640x480, got {args.resolution!r}") from None
+    if not (64 <= width <= 8192 and 64 <= height <= 8192):
+        raise ProblemError(f"--resolution: width and height must be in 64 … 8192, got {args.resolution}")
+    if not 1 <= args.poses <= 10000:
+        raise ProblemError(f"--poses: must be in 1 … 10000, got {args.poses}")
+    if not 0 <= args.noise <= 100:
+        raise ProblemError(f"--noise: must be in 0 … 100 grey levels, got {args.noise}")
+    check_output(args.out)
+    with atomic_directory(args.out) as scratch:
+        table = run_vision_demo(scratch, args.poses, args.seed, width, height, args.noise)
+    print(table, end="")
+    print(f"wrote {args.out}/", file=sys.stderr)
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from .estimation.calibration import Calibration, refine_marks
+
+    import cv2
+
+    image = cv2.imread(str(args.image), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise ProblemError(f"--image: cannot read {args.image} as an image")
+    try:
+        points = json.loads(args.points.read_text())
+        pixels, world = points["pixels"], points["world"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ProblemError(f"--points: expected a JSON file with 'pixels' and 'world' lists: {exc}") from None
+    check_output(args.out.parent if str(args.out.parent) else Path("."))
+    refined = refine_marks(image, pixels)
+    calibration = Calibration.from_points(refined, world, points.get("camera_matrix"), points.get("distortion"),
+                                          points.get("camera_position"), float(points.get("plate_height", 0.030)))
+    residual = calibration.to_floor(refined) - np.asarray(world, dtype=float)
+    calibration.save(args.out)
+    print(f"calibration from {len(refined)} points: RMS residual {np.sqrt(np.mean(np.sum(residual**2, 1))) * 1e3:.3f} mm"
+          f", max {np.max(np.hypot(*residual.T)) * 1e3:.3f} mm; wrote {args.out}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -284,6 +345,8 @@ _COMMANDS = {
     "sweep": _cmd_sweep,
     "codegen": _cmd_codegen,
     "bench": _cmd_bench,
+    "vision-demo": _cmd_vision_demo,
+    "calibrate": _cmd_calibrate,
     "demo": _cmd_demo,
 }
 

@@ -3,6 +3,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from nmpc_khepera.cli import main
@@ -156,3 +157,35 @@ def test_bench_command_small(capsys):
     assert [row.split("|")[2].strip() for row in rows] == ["ipopt", "sqp-qrqp (C)", "rti (Python)", "rti (C lib)"]
     code, _, err = invoke(capsys, "bench", "--horizons", "x")
     assert code == 2 and "--horizons" in err
+
+
+def test_vision_demo_and_calibrate_commands(capsys, in_tmp):
+    import json as _json
+
+    import cv2
+
+    from nmpc_khepera.estimation.calibration import Calibration
+    from nmpc_khepera.estimation.camera import CameraModel, SyntheticCamera
+
+    code, out, err = invoke(capsys, "vision-demo", "--poses", "4", "--out", "vd")
+    assert code == 0, err
+    assert "| thesis | 4 | 0 |" in out and (in_tmp / "vd" / "blobs-0.png").is_file()
+    assert (in_tmp / "vd" / "vision.md").read_text().count("|") > 20
+    code, _, err = invoke(capsys, "vision-demo", "--resolution", "big", "--out", "vd2")
+    assert code == 2 and "--resolution" in err and not (in_tmp / "vd2").exists()
+
+    model = CameraModel()
+    marks = [[x, y] for x in (0.05, 0.2, 0.35) for y in (0.12, 0.38)]
+    cv2.imwrite("floor.png", SyntheticCamera(model=model, noise_sigma=1.0).render_points(marks))
+    marked = model.project([[x, y, 0.0] for x, y in marks]) + 0.7  # a user's clicks, off by a fraction of a pixel
+    (in_tmp / "points.json").write_text(_json.dumps({
+        "pixels": marked.tolist(), "world": marks, "camera_matrix": model.camera_matrix.tolist(),
+        "distortion": model.dist_coeffs.tolist()}))
+    code, out, err = invoke(capsys, "calibrate", "--image", "floor.png", "--points", "points.json",
+                            "--out", "calibration.json")
+    assert code == 0, err and "RMS residual" in out
+    calibration = Calibration.load(in_tmp / "calibration.json")
+    probe = model.project([[0.3, 0.2, 0.0]])
+    assert np.hypot(*(calibration.to_floor(probe)[0] - [0.3, 0.2])) < 1e-3
+    code, _, err = invoke(capsys, "calibrate", "--image", "nope.png", "--points", "points.json", "--out", "c.json")
+    assert code == 2 and "--image" in err

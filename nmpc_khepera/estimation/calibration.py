@@ -115,6 +115,25 @@ class Calibration:
             raise ProblemError(f"calibration: cannot read {path}: {exc}") from None
 
 
+def refine_marks(image: np.ndarray, pixels, half: int = 8) -> np.ndarray:
+    """Sub-pixel centres of the bright marks near the given pixels (intensity-weighted, floor removed)."""
+    refined = []
+    grey = image.astype(float)
+    for u, v in np.asarray(pixels, dtype=float).reshape(-1, 2):
+        x0, y0 = int(round(u)) - half, int(round(v)) - half
+        if x0 < 0 or y0 < 0 or x0 + 2 * half + 1 > image.shape[1] or y0 + 2 * half + 1 > image.shape[0]:
+            raise ProblemError(f"calibration: the mark at ({u:.1f}, {v:.1f}) px is too close to the image border")
+        window = grey[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1]
+        border = np.concatenate([window[0], window[-1], window[:, 0], window[:, -1]])
+        weights = np.clip(window - np.median(border) - 3 * border.std(), 0, None)
+        if weights.sum() <= 0:
+            refined.append([u, v])  # no mark to refine on: keep the marked pixel
+            continue
+        yy, xx = np.mgrid[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1]
+        refined.append([(weights * xx).sum() / weights.sum(), (weights * yy).sum() / weights.sum()])
+    return np.array(refined)
+
+
 def camera_centre(homography: np.ndarray, camera_matrix: np.ndarray) -> np.ndarray:
     """The camera centre (world, m) from the floor homography and the intrinsics.
 

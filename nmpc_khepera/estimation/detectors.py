@@ -209,19 +209,30 @@ class BlobDetector(Detector):
 
     def _detect(self, frame: np.ndarray) -> Detection:
         white = self.binarise(frame).astype(np.uint8)
-        count, labels, stats, centroids = cv2.connectedComponentsWithStats(white, connectivity=8)
+        # Find the body on a half-resolution mask, then label it at full resolution in its box only.
+        coarse = np.ascontiguousarray(white[::2, ::2])
+        count, _, stats, centroids = cv2.connectedComponentsWithStats(coarse, connectivity=8)
         if count <= 1:
             return NoMeasurement("blobs: no white component")
-        radius = self.radius_px(centroids[1:][np.argmax(stats[1:, cv2.CC_STAT_AREA])])
+        radius = self.radius_px(2 * centroids[1:][np.argmax(stats[1:, cv2.CC_STAT_AREA])])
         expected = math.pi * radius**2
-        areas = stats[1:, cv2.CC_STAT_AREA]
-        best = 1 + int(np.argmin(np.abs(areas - 0.9 * expected)))
-        x, y, w, h, area = stats[best]
+        best = 1 + int(np.argmin(np.abs(4 * stats[1:, cv2.CC_STAT_AREA] - 0.9 * expected)))
+        bx, by, bw, bh = (int(v) for v in stats[best, :4])
+        x0, y0 = max(2 * bx - 3, 0), max(2 * by - 3, 0)
+        x1, y1 = min(2 * (bx + bw) + 3, frame.shape[1]), min(2 * (by + bh) + 3, frame.shape[0])
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(np.ascontiguousarray(white[y0:y1, x0:x1]),
+                                                                   connectivity=8)
+        if count <= 1:
+            return NoMeasurement("blobs: no white component")
+        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        x, y, w, h, area = (int(v) for v in stats[best])
+        labels = labels[y : y + h, x : x + w]
+        x, y = x + x0, y + y0
         if x == 0 or y == 0 or x + w >= frame.shape[1] or y + h >= frame.shape[0]:
             return NoMeasurement("blobs: the robot touches the image border (partly out of view)")
         if not 0.5 * expected <= area <= 1.3 * expected:
             return NoMeasurement(f"blobs: no component of the robot's size ({expected:.0f} px expected)")
-        body = (labels[y : y + h, x : x + w] == best).astype(np.uint8)
+        body = (labels == best).astype(np.uint8)
         # Holes of the body are the dots: dark components that do not touch the box's border.
         n_holes, hole_labels, hole_stats, _ = cv2.connectedComponentsWithStats(1 - body, connectivity=4)
         holes = [i for i in range(1, n_holes) if hole_stats[i, cv2.CC_STAT_LEFT] > 0

@@ -109,12 +109,12 @@ class _PoseFilter:
         if z is not None:
             innovation = z - self.pose
             innovation[2] = wrap_angle(innovation[2])
-            S = self.P + self.settings.R
-            distance = float(innovation @ np.linalg.solve(S, innovation))
+            S_inv = np.linalg.inv(self.P + self.settings.R)
+            distance = float(innovation @ S_inv @ innovation)
             if self.settings.gate and distance > self.settings.gate:
                 rejected = True
             else:
-                K = self.P @ np.linalg.inv(S)
+                K = self.P @ S_inv
                 self.pose = self.pose + K @ innovation
                 self.P = (np.eye(3) - K) @ self.P
                 self.P = (self.P + self.P.T) / 2

@@ -1,0 +1,79 @@
+"""Per-frame time of each detector at 640 × 480 and 1280 × 960, and the EKF step time.
+
+Run ``python benchmarks/vision.py``; the table is printed and appended to ``benchmarks/RESULTS.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import numpy as np
+from _common import append_results, stats_us
+
+from nmpc_khepera.command import Command
+from nmpc_khepera.estimation.calibration import from_camera_model
+from nmpc_khepera.estimation.camera import CameraModel, Marking, RobotLook, SyntheticCamera
+from nmpc_khepera.estimation.detectors import DetectorKind, make_detector
+from nmpc_khepera.estimation.kalman import PoseEkf
+from nmpc_khepera.estimation.vision_demo import demo_poses
+
+MARKING = {DetectorKind.THESIS: Marking.DOTS, DetectorKind.BLOBS: Marking.DOTS, DetectorKind.ARUCO: Marking.ARUCO}
+
+
+def detector_rows(frames: int, repeats: int):
+    rows = []
+    for width, height in ((640, 480), (1280, 960)):
+        model = CameraModel(width=width, height=height)
+        calibration = from_camera_model(model)
+        poses = demo_poses(frames, 0, model)
+        baseline = None
+        for kind in DetectorKind:
+            camera = SyntheticCamera(model=model, robot=dataclasses.replace(RobotLook(), marking=MARKING[kind]))
+            images = [camera.render(p) for p in poses]
+            detector = make_detector(kind, calibration)
+            detector.detect(images[0])  # warm up
+            samples = []
+            for _ in range(repeats):
+                for image in images:
+                    started = time.perf_counter()
+                    detector.detect(image)
+                    samples.append(time.perf_counter() - started)
+            median, p99 = stats_us(samples)
+            baseline = baseline or median
+            rows.append((f"{width}×{height}", kind.value, median, p99, median / baseline))
+    return rows
+
+
+def ekf_row(steps: int):
+    ekf = PoseEkf()
+    ekf.update(0.0, np.array([0.0, 0.0, 0.0]))
+    rng = np.random.default_rng(0)
+    samples = []
+    for k in range(1, steps + 1):
+        z = np.array([0.001 * k, 0.0, 0.0]) + rng.normal(0, [5e-4, 5e-4, 0.02])
+        started = time.perf_counter()
+        ekf.update(0.01 * k, z, Command(0.1, 0.0))
+        samples.append(time.perf_counter() - started)
+    median, p99 = stats_us(samples[100:])
+    return ("—", "EKF predict+update", median, p99, float("nan"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=24)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--no-record", action="store_true")
+    args = parser.parse_args()
+    rows = [*detector_rows(args.frames, args.repeats), ekf_row(5000)]
+    lines = ["| frame | what | median [µs] | p99 [µs] | × thesis detector |", "|---|---|---:|---:|---:|"]
+    lines += [f"| {size} | {what} | {median:.1f} | {p99:.1f} | {ratio:.2f} |" for size, what, median, p99, ratio in rows]
+    table = "\n".join(lines)
+    print(table)
+    if not args.no_record:
+        append_results("vision: detectors and EKF (benchmarks/vision.py)", table)
+
+
+if __name__ == "__main__":
+    main()

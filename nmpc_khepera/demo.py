@@ -6,6 +6,8 @@ Writes into ``out/``:
   overlaid (figures, per-run trajectory CSVs, ``results.csv``);
 * ``sweep-thesis_mpc/``: thesis Tables 2–6 (Fig. 14–23);
 * ``sweep-mpc_mismatch/``: the linear MPC family under a plant–model mismatch;
+* ``sweep-thesis_ebcuf/``: the EBCUF tables and the sampled boundary;
+* ``vision/``: every detector on rendered camera frames (annotated PNGs, error table);
 * ``summary.md``: every table, also printed.
 """
 
@@ -48,6 +50,11 @@ def run_demo(out: Path, steps: int | None = None, workers: int = 2) -> str:
         folder = out / ("all_controllers" if experiment.name == "all_controllers" else f"sweep-{experiment.name}")
         with atomic_directory(folder) as scratch:
             summaries.append(write_results(experiment, results, scratch))
+    from .estimation.vision_demo import run_vision_demo
+
+    with atomic_directory(out / "vision") as scratch:
+        vision = run_vision_demo(scratch, count=12)
+    summaries.append("## vision: detectors on synthetic 640×480 frames\n\n" + vision)
     summary = "# nmpc_khepera demo\n\n" + "\n".join(summaries)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.md").write_text(summary)

@@ -23,6 +23,7 @@ import dataclasses
 import enum
 import hashlib
 import json
+import logging
 import os
 import shutil
 import subprocess
@@ -36,6 +37,8 @@ import numpy as np
 from .errors import NmpcKheperaError
 from .model import NU, NX, Discretisation, UnicycleModel
 from .problem import Problem
+
+log = logging.getLogger(__name__)
 
 #: Bumped when the generated code changes shape, so old cache entries are not reused.
 GENERATOR_VERSION = 1
@@ -155,7 +158,9 @@ def cached_library(key: str, name: str, build: Callable[[], Sequence[ca.Function
         if recorded.get("sha256") == _sha256(library):
             return library
     except (OSError, ValueError):
-        pass
+        log.info("cache entry %s missing or unreadable: rebuilding", folder)
+    else:
+        log.warning("cache entry %s does not match its manifest: rebuilding", folder)
     shutil.rmtree(folder, ignore_errors=True)
     folder.parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=folder.parent))

@@ -19,6 +19,7 @@ of the robot's top plate. A detector never raises for a bad frame.
 
 from __future__ import annotations
 
+import abc
 import enum
 import logging
 import math
@@ -82,7 +83,7 @@ def validate_frame(frame) -> np.ndarray | NoMeasurement:
     return frame
 
 
-class Detector:
+class Detector(abc.ABC):
     """Base: frame validation, the robot's expected size in pixels, and the safety net."""
 
     kind: DetectorKind
@@ -118,8 +119,9 @@ class Detector:
             log.warning("%s detector failed on a frame: %s", self.kind.value, exc)
             return NoMeasurement(f"{self.kind.value}: {type(exc).__name__}: {exc}")
 
+    @abc.abstractmethod
     def _detect(self, frame: np.ndarray) -> Detection:
-        raise NotImplementedError
+        """Find the robot in a validated grey frame."""
 
     def _pose(self, centre_px, front_px, back_px, quality: float) -> Measurement:
         world = self.calibration.to_plane(np.array([centre_px, front_px, back_px]))

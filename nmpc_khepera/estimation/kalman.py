@@ -13,6 +13,7 @@ The heading estimate is kept continuous (not wrapped), so it never jumps by 2π.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import casadi as ca
@@ -69,7 +70,7 @@ class Estimate:
     rejected: bool  # a measurement arrived and was gated out
 
 
-class _PoseFilter:
+class _PoseFilter(abc.ABC):
     def __init__(self, settings: KalmanSettings | None = None) -> None:
         self.settings = settings or KalmanSettings()
         self.pose: np.ndarray | None = None
@@ -83,8 +84,9 @@ class _PoseFilter:
         self.P = np.eye(3) * 1e-4 if covariance is None else np.asarray(covariance, dtype=float)
         self._t = self._t_measured = None
 
+    @abc.abstractmethod
     def predict(self, command: Command | None, dt: float) -> None:
-        raise NotImplementedError
+        """Propagate the pose and covariance over ``dt`` seconds with the applied command."""
 
     def update(self, t: float, measurement, command: Command | None = None) -> Estimate | None:
         """Predict to time t with the applied command, then correct with ``measurement`` (or not).

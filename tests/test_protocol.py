@@ -1,0 +1,62 @@
+import pytest
+
+from nmpc_khepera.hardware.protocol import (
+    Letter,
+    ProtocolError,
+    decode_command,
+    decode_reply,
+    encode_command,
+    encode_reply,
+    units_from_speed,
+)
+
+
+@pytest.mark.parametrize(("letter", "values", "reply"), [
+    (Letter.SET_SPEED, (5, -12), ()), (Letter.READ_SPEED, (), (3, -4)), (Letter.SET_POSITION, (0, 0), ()),
+    (Letter.READ_POSITION, (), (123456, -7)), (Letter.VERSION, (), (5, 2)), (Letter.LED, (1, 1), ()),
+    (Letter.PROXIMITY, (), (0, 1, 2, 3, 4, 5, 6, 1023)),
+])  # fmt: skip
+def test_round_trip(letter, values, reply):
+    line = encode_command(letter, *values)
+    assert line.endswith(b"\r") and line.startswith(letter.value.encode())
+    assert decode_command(line) == (letter, values)
+    assert decode_command(line[:-1] + b"\n") == (letter, values)  # LF works as well
+    assert decode_reply(encode_reply(letter, *reply), letter) == reply
+
+
+def test_exact_bytes():
+    assert encode_command(Letter.SET_SPEED, 5, -3) == b"D,5,-3\r"
+    assert encode_reply(Letter.READ_POSITION, 10, 20) == b"h,10,20\r\n"
+
+
+@pytest.mark.parametrize(("line", "pattern"), [
+    (b"x,1,2\r\n", "expected letter 'e'"),
+    (b"e,1\r\n", "expected 2 fields"),
+    (b"e,1,a\r\n", "non-numeric"),
+    (b"e,1,2" + b"0" * 80 + b"\r\n", "too long"),
+    (b"e,1,2", r"not terminated by \\r\\n"),
+    (b"e,1,2\n", r"not terminated by \\r\\n"),
+    (b"\xff\xfe\r\n", "not ASCII"),
+    (b"\r\n", "empty"),
+])  # fmt: skip
+def test_malformed_replies(line, pattern):
+    with pytest.raises(ProtocolError, match=pattern):
+        decode_reply(line, Letter.READ_SPEED)
+
+
+def test_malformed_commands():
+    with pytest.raises(ProtocolError, match="unknown letter"):
+        decode_command(b"Z\r")
+    with pytest.raises(ProtocolError, match="expected 2 values"):
+        decode_command(b"D,1\r")
+    with pytest.raises(ProtocolError, match="not terminated"):
+        decode_command(b"D,1,2")
+    with pytest.raises(ProtocolError, match="−127 … 127"):
+        encode_command(Letter.SET_SPEED, 200, 0)
+    with pytest.raises(ProtocolError, match="integers"):
+        encode_command(Letter.SET_SPEED, 1.5, 0)
+
+
+def test_speed_units():
+    assert units_from_speed(0.008) == pytest.approx(1.0)
+    assert units_from_speed(127 * 0.008) == pytest.approx(127)

@@ -20,6 +20,8 @@ from scipy.integrate import solve_ivp
 
 from .command import Command, Status
 from .controllers.base import Controller
+from .errors import ProblemError
+from .estimation.kalman import PoseEkf
 from .model import UnicycleModel
 from .problem import Problem
 from .trajectory import Trajectory
@@ -48,7 +50,11 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
     Trajectory
         N + 1 rows; the last row's command is the final stop.
     """
+    measuring = hasattr(plant, "measure")
     if getattr(controller, "continuous", False):
+        if measuring:
+            raise ProblemError("controller.time_base: a continuous-time controller needs the ideal plant; "
+                               "valid with --plant khepera: controller.time_base=sampled")
         return _simulate_continuous(problem, controller, plant, progress)
     steps, dt = problem.steps, problem.dt
     reference = problem.reference
@@ -61,10 +67,32 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
 
     controller.reset(problem)
     state = plant.reset(problem.x0)
+    # With a camera (the twin), the controller sees the EKF's estimate of the measurements, not the truth.
+    estimator = PoseEkf(axle_length=problem.model.axle_length) if measuring else None
+    model = UnicycleModel(problem.model.axle_length)
+    measured = np.full((steps + 1, 3), np.nan) if measuring else None
+    estimated = np.full((steps + 1, 3), np.nan) if measuring else None
+    command = Command.stop()
     for k in range(steps):
         states[k] = state
+        seen = state
+        if estimator is not None:
+            z = plant.measure()
+            if z is not None:
+                measured[k] = z
+            # Predict with what the wheels can do, not with what was asked for.
+            applied = model.within_wheel_limit(np.array([command.v, command.omega]), problem.limits.wheel_speed)
+            estimate = estimator.update(times[k], z, Command(float(applied[0]), float(applied[1])))
+            if estimate is None or estimate.stale:
+                log.warning("t=%.3f s: no recent camera measurement; stopping the robot", times[k])
+                command = Command.stop()
+                commands[k] = 0.0, 0.0
+                statuses[k] = Status.STOPPED.value
+                state = plant.apply(command, dt)
+                continue
+            seen = estimated[k] = estimate.pose
         started = time.perf_counter()
-        command = controller.step(times[k], state, reference)
+        command = controller.step(times[k], seen, reference)
         elapsed = time.perf_counter() - started
         if not command.is_finite:
             log.warning("t=%.3f s: %s returned a non-finite command (%s, %s); stopping the robot",
@@ -79,10 +107,11 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
             progress(k + 1, steps)
     states[steps] = state
     statuses[steps] = Status.STOPPED.value
-    return _trajectory(problem, times, states, commands, solve_times, iterations, statuses)
+    return _trajectory(problem, times, states, commands, solve_times, iterations, statuses, measured, estimated)
 
 
-def _trajectory(problem, times, states, commands, solve_times, iterations, statuses) -> Trajectory:
+def _trajectory(problem, times, states, commands, solve_times, iterations, statuses, measured=None,
+                estimated=None) -> Trajectory:
     reference = problem.reference
     sample = reference.sample(times)
     wheels = UnicycleModel(problem.model.axle_length).wheel_speeds(commands[:, 0], commands[:, 1])
@@ -91,7 +120,7 @@ def _trajectory(problem, times, states, commands, solve_times, iterations, statu
         x_ref=sample.x, y_ref=sample.y, theta_ref=sample.theta,
         v=commands[:, 0], omega=commands[:, 1], v_left=wheels[:, 0], v_right=wheels[:, 1],
         solve_time_s=solve_times, status=statuses, iterations=iterations,
-        v_ref=sample.v, omega_ref=sample.omega,
+        v_ref=sample.v, omega_ref=sample.omega, measured=measured, estimated=estimated,
     )  # fmt: skip
 
 

@@ -33,6 +33,7 @@ class PlantKind(enum.Enum):
     """Which plant the loop drives."""
 
     IDEAL = "ideal"  # the continuous unicycle, integrated exactly
+    KHEPERA = "khepera"  # the digital twin: integer wheels, lag, friction, camera noise (see plant/khepera.py)
 
 
 def _finite_vector(name: str, values: Iterable[float], lengths: tuple[int, ...], what: str) -> Vector:
@@ -139,6 +140,36 @@ class Mismatch:
 
 
 @dataclass(frozen=True)
+class TwinSettings:
+    """Physics and sensing of the Khepera twin (``plant/khepera.py``); SI units, wheel commands in protocol units."""
+
+    motor_lag_s: float = 0.03
+    dead_zone_units: float = 1.0
+    gain_left: float = 1.0
+    gain_right: float = 0.98
+    dithering: bool = False
+    command_time_s: float = 0.001
+    substep_s: float = 0.002
+    camera_sigma_m: float = 0.001
+    camera_sigma_rad: float = 0.02
+    camera_latency_s: float = 0.0
+    camera_drop_rate: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("motor_lag_s", "command_time_s", "substep_s"):
+            if not getattr(self, name) > 0:
+                raise ProblemError(f"twin.{name}: must be > 0, got {getattr(self, name)}")
+        for name in ("dead_zone_units", "camera_sigma_m", "camera_sigma_rad", "camera_latency_s"):
+            if not getattr(self, name) >= 0:
+                raise ProblemError(f"twin.{name}: must be ≥ 0, got {getattr(self, name)}")
+        for name in ("gain_left", "gain_right"):
+            if not 0 < getattr(self, name) <= 2:
+                raise ProblemError(f"twin.{name}: must be in (0, 2], got {getattr(self, name)}")
+        if not 0 <= self.camera_drop_rate < 1:
+            raise ProblemError(f"twin.camera_drop_rate: must be in [0, 1), got {self.camera_drop_rate}")
+
+
+@dataclass(frozen=True)
 class Problem:
     """One closed-loop scenario.
 
@@ -163,6 +194,8 @@ class Problem:
         The plant the loop drives.
     mismatch : Mismatch
         How the plant deviates from the controllers' model.
+    twin : TwinSettings
+        Physics and camera model of the ``khepera`` plant (``twin.<field>``).
     controller : dict
         Controller parameters (``controller.<param>``), checked by the controller.
     tuning : dict
@@ -186,6 +219,7 @@ class Problem:
     u0: Vector = (0.0, 0.0)
     plant: PlantKind = PlantKind.IDEAL
     mismatch: Mismatch = field(default_factory=Mismatch)
+    twin: TwinSettings = field(default_factory=TwinSettings)
     controller: dict[str, Any] = field(default_factory=dict)
     solver: dict[str, Any] = field(default_factory=dict)
     tuning: dict[str, tuple[str, ...]] = field(default_factory=dict)
@@ -227,7 +261,7 @@ class Problem:
 # --------------------------------------------------------------------------
 
 _OPEN_SECTIONS = ("controller", "solver")  # free-form keys, checked by their consumer
-_FIXED_SECTIONS = ("horizon", "weights", "limits", "model", "reference", "mismatch")
+_FIXED_SECTIONS = ("horizon", "weights", "limits", "model", "reference", "mismatch", "twin")
 
 
 def parse_value(text: str) -> float | int | Vector | str:
@@ -270,6 +304,13 @@ def _coerce(key: str, hint: Any, text: str) -> Any:
             return None
         (inner,) = [a for a in args if a is not type(None)]
         return _coerce(key, inner, text)
+    if hint is bool:
+        lowered = text.strip().lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ProblemError(f"{key}: expected true or false, got {text!r}")
     if hint is int:
         try:
             return int(text)

@@ -41,6 +41,8 @@ class Trajectory:
     iterations: np.ndarray
     v_ref: np.ndarray
     omega_ref: np.ndarray
+    measured: np.ndarray | None = None  # (N+1, 3) camera measurements, NaN where none arrived
+    estimated: np.ndarray | None = None  # (N+1, 3) the estimates the controller saw
 
     def __len__(self) -> int:
         return len(self.t)
@@ -56,11 +58,16 @@ class Trajectory:
         return np.column_stack([self.x_ref, self.y_ref, self.theta_ref])
 
     def write_csv(self, path: Path) -> None:
-        """Write ``trajectory.csv`` with the columns of :data:`COLUMNS`."""
+        """Write ``trajectory.csv``: :data:`COLUMNS`, then the estimation columns when there are any."""
+        names = list(COLUMNS)
         columns = [getattr(self, name) for name in COLUMNS]
+        for prefix, values in (("meas", self.measured), ("est", self.estimated)):
+            if values is not None:
+                names += [f"x_{prefix}", f"y_{prefix}", f"theta_{prefix}"]
+                columns += [values[:, 0], values[:, 1], values[:, 2]]
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(COLUMNS)
+            writer.writerow(names)
             for row in zip(*columns):
                 writer.writerow([value if isinstance(value, str) else f"{value:.12g}" for value in row])
 
@@ -70,7 +77,13 @@ class Trajectory:
         with open(path, newline="") as handle:
             rows = list(csv.DictReader(handle))
         data = {}
+        for prefix, name in (("meas", "measured"), ("est", "estimated")):
+            keys = [f"x_{prefix}", f"y_{prefix}", f"theta_{prefix}"]
+            if rows and keys[0] in rows[0]:
+                data[name] = np.array([[float(row[k]) for k in keys] for row in rows])
         for f in fields(cls):
+            if f.name in ("measured", "estimated"):
+                continue
             values = [row[f.name] for row in rows]
             if f.name == "status":
                 data[f.name] = np.array(values, dtype=object)

@@ -43,6 +43,9 @@ class KalmanSettings:
         Mahalanobis-squared threshold; 0 disables gating.
     stale_after : float
         Seconds without an accepted measurement after which the estimate is stale.
+    reacquire_after : int
+        Consecutive gated-out measurements after which the filter restarts
+        from the measurement: the prediction, not the camera, has gone astray.
     """
 
     position_sigma: float = 0.5e-3
@@ -52,6 +55,7 @@ class KalmanSettings:
     drift_sigma: float = 0.002
     gate: float = GATE_3DOF_999
     stale_after: float = 0.5
+    reacquire_after: int = 5
 
     @property
     def R(self) -> np.ndarray:
@@ -77,6 +81,7 @@ class _PoseFilter(abc.ABC):
         self.P = np.eye(3)
         self._t: float | None = None
         self._t_measured: float | None = None
+        self._rejections = 0
 
     def reset(self, pose=None, covariance=None) -> None:
         """Start from ``pose`` (or from the first measurement when None)."""
@@ -115,7 +120,13 @@ class _PoseFilter(abc.ABC):
             distance = float(innovation @ S_inv @ innovation)
             if self.settings.gate and distance > self.settings.gate:
                 rejected = True
+                self._rejections += 1
+                if self._rejections >= self.settings.reacquire_after:
+                    self.pose, self.P = z.copy(), self.settings.R.copy()
+                    self._rejections, rejected, accepted = 0, False, True
+                    self._t_measured = t
             else:
+                self._rejections = 0
                 K = self.P @ S_inv
                 self.pose = self.pose + K @ innovation
                 self.P = (np.eye(3) - K) @ self.P

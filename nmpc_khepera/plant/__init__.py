@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from ..problem import PlantKind, Problem
 from .ideal import IdealPlant
+from .khepera import KheperaTwin
 
 
-def make_plant(problem: Problem, seed: int | None = None) -> IdealPlant:
+def make_plant(problem: Problem, seed: int | None = None):
     """The plant named by ``problem.plant``; ``seed`` feeds plants that draw random numbers."""
-    factories = {PlantKind.IDEAL: lambda: IdealPlant(problem.model.axle_length, problem.mismatch)}
+    factories = {
+        PlantKind.IDEAL: lambda: IdealPlant(problem.model.axle_length, problem.mismatch),
+        PlantKind.KHEPERA: lambda: KheperaTwin(problem.twin, problem.model.axle_length, seed),
+    }
     return factories[problem.plant]()
 
 
-__all__ = ["IdealPlant", "make_plant"]
+__all__ = ["IdealPlant", "KheperaTwin", "make_plant"]

@@ -1,0 +1,90 @@
+"""The Khepera digital twin (``--plant khepera``): what the ideal unicycle leaves out.
+
+* Wheel commands are integers of 8 mm/s, |u| ≤ 127 (optionally dithered
+  between neighbours within the sample, see :mod:`nmpc_khepera.hardware.dithering`).
+* First-order motor lag, and a dry-friction dead zone: commands below
+  ``dead_zone_units`` do not turn the wheel.
+* A per-wheel gain mismatch.
+* Encoder counts, 0.08 mm of wheel travel per pulse.
+* A camera noise model: Gaussian noise on (x, y, θ), latency and dropped frames.
+
+The defaults are deliberately mild, documented guesses for a Khepera I on a
+smooth table; every one is a ``twin.<field>`` setting. Everything random
+draws from one seeded generator.
+"""
+
+from __future__ import annotations
+
+import math
+import numpy as np
+
+from ..command import Command
+from ..fastcall import FastFunction
+from ..hardware.dithering import plan
+from ..model import AXLE_LENGTH_M, ENCODER_PULSE_M, SPEED_UNIT_M_S, Discretisation, UnicycleModel, wrap_angle
+from ..problem import TwinSettings
+
+
+class KheperaTwin:
+    """The digital twin; ``apply(command, dt)`` like the ideal plant, plus ``measure()`` and encoders."""
+
+    def __init__(self, settings: TwinSettings | None = None, axle_length: float = AXLE_LENGTH_M,
+                 seed: int | None = 0) -> None:
+        self.settings = settings or TwinSettings()
+        self.model = UnicycleModel(axle_length)
+        self._step = FastFunction(self.model.step(Discretisation.ARCS))
+        self._rng = np.random.default_rng(seed)
+        self.reset((0.0, 0.0, 0.0))
+
+    def reset(self, x0) -> np.ndarray:
+        """Place the robot at ``x0`` at rest; encoders at zero."""
+        self.state = np.asarray(x0, dtype=float).copy()
+        self.wheels = np.zeros(2)  # actual wheel speeds, m/s
+        self.encoders = np.zeros(2)  # pulses (fractional; the protocol reports the integer part)
+        self.commanded = (0, 0)
+        self.time = 0.0
+        self._history = [(0.0, self.state.copy())]
+        return self.state.copy()
+
+    def apply(self, command: Command, dt: float) -> np.ndarray:
+        """Command (v, ω) for ``dt`` seconds through the integer, lagging, frictional wheels."""
+        left, right = self.model.wheel_speeds(command.v, command.omega)[0] / SPEED_UNIT_M_S
+        command_time = self.settings.command_time_s if self.settings.dithering else None
+        for l_units, r_units, duration in plan(left, right, dt, command_time).segments:
+            self.run_units(l_units, r_units, duration)
+        return self.state.copy()
+
+    def run_units(self, left: int, right: int, duration: float) -> None:
+        """Hold integer wheel commands for ``duration`` seconds (what the serial link does)."""
+        s = self.settings
+        self.commanded = (int(left), int(right))
+        target = np.array([left * s.gain_left, right * s.gain_right]) * SPEED_UNIT_M_S
+        target[np.abs([left, right]) < s.dead_zone_units] = 0.0
+        steps = max(int(math.ceil(duration / s.substep_s - 1e-9)), 1)
+        h = duration / steps
+        blend = 1.0 - math.exp(-h / s.motor_lag_s)
+        for _ in range(steps):
+            self.wheels = self.wheels + (target - self.wheels) * blend
+            v = (self.wheels[0] + self.wheels[1]) / 2
+            omega = (self.wheels[1] - self.wheels[0]) / self.model.axle_length
+            self.state = self._step(self.state, (v, omega), h)[0].copy()
+            self.encoders += self.wheels * h / ENCODER_PULSE_M
+            self.time += h
+            self._history.append((self.time, self.state.copy()))
+        # Keep one latency's worth of history (and a margin) for the camera.
+        horizon = self.time - s.camera_latency_s - 1.0
+        while len(self._history) > 2 and self._history[1][0] < horizon:
+            self._history.pop(0)
+
+    def measure(self) -> np.ndarray | None:
+        """A camera measurement of the pose ``camera_latency_s`` ago, or None for a dropped frame."""
+        s = self.settings
+        if self._rng.random() < s.camera_drop_rate:
+            return None
+        when = self.time - s.camera_latency_s
+        times = np.array([t for t, _ in self._history])
+        index = int(np.clip(np.searchsorted(times, when), 0, len(times) - 1))
+        pose = self._history[index][1].copy()
+        pose += self._rng.normal(0.0, [s.camera_sigma_m, s.camera_sigma_m, s.camera_sigma_rad])
+        pose[2] = wrap_angle(pose[2])  # a detector reports headings in (−π, π]
+        return pose

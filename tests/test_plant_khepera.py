@@ -1,0 +1,75 @@
+import numpy as np
+import pytest
+
+from nmpc_khepera.command import Command
+from nmpc_khepera.controllers import configure
+from nmpc_khepera.errors import ProblemError
+from nmpc_khepera.loop import run
+from nmpc_khepera.model import ENCODER_PULSE_M, SPEED_UNIT_M_S
+from nmpc_khepera.plant import KheperaTwin, make_plant
+from nmpc_khepera.problem import TwinSettings, apply_overrides, load_problem
+
+EXACT = TwinSettings(motor_lag_s=1e-6, dead_zone_units=0.0, gain_left=1.0, gain_right=1.0, camera_sigma_m=0.0,
+                     camera_sigma_rad=0.0)
+
+
+def test_commands_are_quantised_to_integer_units():
+    twin = KheperaTwin(EXACT)
+    twin.reset((0.0, 0.0, 0.0))
+    twin.apply(Command(4.8 * SPEED_UNIT_M_S, 0.0), 1.0)
+    assert twin.commanded == (5, 5)
+    assert twin.state[0] == pytest.approx(5 * SPEED_UNIT_M_S, rel=1e-4)  # 5 units for 1 s
+
+
+def test_dithering_realises_the_fraction():
+    twin = KheperaTwin(TwinSettings(**{**EXACT.__dict__, "dithering": True}))
+    twin.reset((0.0, 0.0, 0.0))
+    twin.apply(Command(4.8 * SPEED_UNIT_M_S, 0.0), 0.16)
+    assert twin.state[0] / 0.16 == pytest.approx(4.8 * SPEED_UNIT_M_S, rel=0.01)
+
+
+def test_lag_dead_zone_gains_and_encoders():
+    twin = KheperaTwin(TwinSettings(motor_lag_s=0.05, dead_zone_units=1.5, gain_left=1.0, gain_right=0.9))
+    twin.reset((0.0, 0.0, 0.0))
+    twin.run_units(1, 1, 1.0)  # below the dead zone: the wheels do not turn
+    assert np.allclose(twin.state, 0.0) and np.allclose(twin.wheels, 0.0)
+    twin.run_units(10, 10, 0.05)  # one time constant: 63 % of the target
+    assert twin.wheels[0] == pytest.approx(10 * SPEED_UNIT_M_S * (1 - np.exp(-1)), rel=0.02)
+    twin.run_units(10, 10, 1.0)
+    assert twin.wheels[1] == pytest.approx(0.9 * twin.wheels[0], rel=1e-3)  # right-wheel gain
+    assert twin.state[2] < 0  # the weaker right wheel turns it clockwise
+    travel = twin.encoders * ENCODER_PULSE_M
+    assert travel[0] > travel[1] > 0
+
+
+def test_camera_noise_latency_and_drops_are_seeded():
+    settings = TwinSettings(camera_sigma_m=0.002, camera_drop_rate=0.3, camera_latency_s=0.1)
+    a, b = KheperaTwin(settings, seed=4), KheperaTwin(settings, seed=4)
+    for twin in (a, b):
+        twin.reset((0.0, 0.0, 0.0))
+        twin.run_units(20, 20, 1.0)
+    samples_a = [a.measure() for _ in range(200)]
+    samples_b = [b.measure() for _ in range(200)]
+    drops = sum(s is None for s in samples_a)
+    assert 40 < drops < 80 and drops == sum(s is None for s in samples_b)
+    seen = np.array([s for s in samples_a if s is not None])
+    # Latency: the camera sees where the robot was 0.1 s ago (0.9 s of travel at 20 units).
+    assert np.mean(seen[:, 0]) < a.state[0] - 0.01
+    assert np.std(seen[:, 1]) == pytest.approx(0.002, rel=0.2)
+
+
+def test_settings_are_validated_and_settable():
+    problem = apply_overrides(load_problem("sine"), ["plant=khepera", "twin.dithering=true", "twin.motor_lag_s=0.02"])
+    assert isinstance(make_plant(problem, seed=1), KheperaTwin)
+    assert problem.twin.dithering and problem.twin.motor_lag_s == 0.02
+    with pytest.raises(ProblemError, match="twin.camera_drop_rate"):
+        apply_overrides(load_problem("sine"), ["twin.camera_drop_rate=1.5"])
+
+
+def test_closed_loop_on_the_twin_goes_through_the_ekf():
+    problem = configure(load_problem("point_to_point"), "lmpc-thetameas", ["plant=khepera"])
+    trajectory, _ = run(problem, "lmpc-thetameas")
+    assert trajectory.measured is not None and trajectory.estimated is not None
+    assert np.hypot(trajectory.x[-1] - 0.45, trajectory.y[-1] - 0.45) < 0.01
+    with pytest.raises(ProblemError, match="continuous-time controller needs the ideal plant"):
+        run(configure(load_problem("ebcuf_origin"), "ebcuf-c", ["plant=khepera"]), "ebcuf-c")

@@ -133,6 +133,26 @@ def build_parser() -> argparse.ArgumentParser:
                                 '"camera_matrix", "distortion", "camera_position", "plate_height"}')
     calibrate.add_argument("--out", type=Path, required=True, metavar="FILE", help="calibration JSON to write")
 
+    runner = commands.add_parser("run", help="the real-time loop on a Khepera (serial port) or the emulator")
+    _add_problem_options(runner)
+    runner.add_argument("--controller", required=True, metavar="NAME", help=f"one of: {', '.join(CONTROLLERS)}")
+    target = runner.add_mutually_exclusive_group(required=True)
+    target.add_argument("--port", metavar="DEVICE", help="serial device of the robot, e.g. /dev/ttyUSB0")
+    target.add_argument("--emulate", action="store_true", help="drive the emulated Khepera on a pseudo-terminal")
+    runner.add_argument("--camera", default="synthetic", metavar="synthetic|INDEX|VIDEO_FILE",
+                        help="camera source (synthetic needs --emulate); default synthetic")
+    runner.add_argument("--calibration", type=Path, help="calibration JSON for a real camera")
+    runner.add_argument("--detector", default="blobs", choices=["thesis", "blobs", "aruco"])
+    runner.add_argument("--ts", type=float, help="sample time, s (default: the problem's dt)")
+    runner.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
+    runner.add_argument("--dithering", action="store_true", help="two-rate commands within each sample")
+
+    emulate = commands.add_parser("emulate", help="serve an emulated Khepera on a pseudo-terminal until Ctrl-C")
+    emulate.add_argument("--seconds", type=float, default=None, help="stop after this long (default: never)")
+    emulate.add_argument("--garble", type=float, default=0.0, help="probability of a garbled reply")
+    emulate.add_argument("--drop", type=float, default=0.0, help="probability of a dropped reply")
+    emulate.add_argument("--delay", type=float, default=0.0, help="extra delay per reply, s")
+
     demo = commands.add_parser("demo", help="the main job: every controller on the thesis scenarios")
     demo.add_argument("--out", metavar="DIR", type=Path, default=Path("out"), help="output directory (default out)")
     return parser
@@ -331,6 +351,71 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .estimation.calibration import Calibration
+    from .hardware.emulator import KheperaEmulator
+    from .hardware.link import LinkError, SerialLink
+    from .hardware.realtime import CaptureSource, SyntheticSource, run_realtime, write_log
+    from .plant.khepera import KheperaTwin
+
+    if args.ts is not None:
+        args.overrides = [*args.overrides, f"dt={args.ts!r}"]
+    problem = _build_problem(args, args.controller)
+    controller = checked_controller(problem, args.controller)
+    if args.camera == "synthetic" and not args.emulate:
+        raise ProblemError("--camera synthetic renders the emulated robot: use it with --emulate, or give a "
+                           "camera index or video file with --calibration")
+    out = args.out or Path("out") / f"run-{problem.name}-{args.controller}"
+    check_output(out)
+    emulator = KheperaEmulator(KheperaTwin(problem.twin, problem.model.axle_length, args.seed), seed=args.seed) \
+        if args.emulate else None
+    try:
+        if emulator is not None:
+            emulator.twin.reset(problem.x0)
+            emulator.start()
+            print(f"emulated Khepera on {emulator.port}", file=sys.stderr)
+        if args.camera == "synthetic":
+            source = SyntheticSource(emulator, args.detector, args.seed)
+        else:
+            if args.calibration is None:
+                raise ProblemError("--calibration: a real camera needs a calibration file (nmpc-khepera calibrate)")
+            source = CaptureSource(args.camera, Calibration.load(args.calibration), args.detector)
+        link = SerialLink(emulator.port if emulator else args.port, args.baud)
+        try:
+            record = run_realtime(problem, controller, link, source, emulator, args.dithering)
+        except LinkError as exc:
+            print(f"{PROG}: error: {exc}; the loop stopped", file=sys.stderr)
+            return 1
+        finally:
+            link.close()
+    finally:
+        if emulator is not None:
+            emulator.close()
+    with atomic_directory(out) as scratch:
+        write_log(record, scratch / "trajectory.csv")
+        summary = {"deadline_misses": record.deadline_misses, "watchdog_trips": record.watchdog_trips,
+                   "garbled_replies": record.garbled_replies, "samples": len(record.rows)}
+        (scratch / "run.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+    print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from .hardware.emulator import Faults, KheperaEmulator
+
+    for name in ("garble", "drop"):
+        if not 0 <= getattr(args, name) < 1:
+            raise ProblemError(f"--{name}: must be a probability in [0, 1), got {getattr(args, name)}")
+    faults = Faults(drop_rate=args.drop, garble_rate=args.garble, extra_delay_s=args.delay)
+    with KheperaEmulator(faults=faults) as emulator:
+        print(emulator.port, flush=True)
+        started = time.monotonic()
+        while args.seconds is None or time.monotonic() - started < args.seconds:
+            time.sleep(0.1)
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -347,6 +432,8 @@ _COMMANDS = {
     "bench": _cmd_bench,
     "vision-demo": _cmd_vision_demo,
     "calibrate": _cmd_calibrate,
+    "run": _cmd_run,
+    "emulate": _cmd_emulate,
     "demo": _cmd_demo,
 }
 

@@ -30,6 +30,30 @@ def tracking_errors(trajectory: Trajectory) -> dict[str, np.ndarray]:
     }
 
 
+#: A point-stabilisation run "settles" within this distance of the target, moving less than it in the last quarter.
+SETTLED_WITHIN_M = 0.01
+
+
+def behaviour(trajectory: Trajectory, position: np.ndarray) -> str:
+    """How a fixed-target run ends; ``tracking`` for a moving reference.
+
+    ``settles``: the last quarter stays within :data:`SETTLED_WITHIN_M` and moves less than that;
+    ``chatters``: it stays within it but keeps moving (the thesis's noise near the goal, §9.3);
+    ``diverges``: it ends farther than twice its start (and over 0.1 m) away; ``oscillates`` otherwise.
+    """
+    if not np.all(np.isfinite(position)):
+        return "diverges"
+    if np.any(np.abs(trajectory.v_ref) > 0):
+        return "tracking"
+    last = trajectory.t >= 0.75 * trajectory.t[-1]
+    motion = float(np.sum(np.hypot(np.diff(trajectory.x[last]), np.diff(trajectory.y[last]))))
+    if np.max(position[last]) < SETTLED_WITHIN_M:
+        return "settles" if motion < SETTLED_WITHIN_M else "chatters"
+    if position[-1] > max(2 * position[0], 0.1):
+        return "diverges"
+    return "oscillates"
+
+
 def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
                     wheel_limit: float = float("inf")) -> dict:
     """The ``metrics.json`` object of a run.
@@ -61,6 +85,7 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         "solve_time_p99_s": float(np.percentile(solve_times, 99)),
         "solve_time_max_s": float(np.max(solve_times)),
         "status_counts": {str(s): int(c) for s, c in zip(statuses, counts)},
+        "behaviour": behaviour(trajectory, position),
         "wheel_speed_limit_m_s": float(wheel_limit),
         "wheel_limit_exceeded_steps": int(np.sum(
             np.maximum(np.abs(trajectory.v_left), np.abs(trajectory.v_right)) > wheel_limit * (1 + 1e-9))),

@@ -89,6 +89,7 @@ SUMMARY_COLUMNS = (
     ("final θ [rad]", "final_heading_error_rad"),
     ("solve median [µs]", "solve_time_median_s"),
     ("solve p99 [µs]", "solve_time_p99_s"),
+    ("behaviour", "behaviour"),
 )
 
 
@@ -100,8 +101,10 @@ def markdown_table(rows: Sequence[tuple[str, dict]]) -> str:
     for label, metrics in rows:
         cells = [label]
         for _, key in SUMMARY_COLUMNS[1:]:
-            value = metrics[key]
-            if key.endswith("_m"):
+            value = metrics.get(key, "—")
+            if isinstance(value, str):
+                cells.append(value)
+            elif key.endswith("_m"):
                 mm = value * 1e3
                 cells.append(f"{mm:.3g}" if abs(mm) >= 1e5 or not math.isfinite(mm) else f"{mm:.3f}")
             elif key.endswith("_s"):

@@ -50,3 +50,17 @@ def test_lateral_error_sign_convention():
     # Heading +y: left of the path is −x.
     tr = make_trajectory(x=[0.1, -0.2], y=[0.5, 0], theta=[0, 0], theta_ref=[np.pi / 2] * 2)
     np.testing.assert_allclose(tracking_errors(tr)["lateral"], [-0.1, 0.2], atol=1e-15)
+
+
+def test_behaviour_of_fixed_target_runs():
+    from nmpc_khepera.metrics import behaviour
+
+    t = np.linspace(0, 10, 101)
+    still = make_trajectory(x=np.exp(-t), y=0 * t, theta=0 * t, theta_ref=0 * t)
+    assert behaviour(still, np.hypot(still.x, still.y)) == "settles"
+    wobble = make_trajectory(x=0.004 * np.sin(5 * t), y=0 * t, theta=0 * t, theta_ref=0 * t)
+    assert behaviour(wobble, np.abs(wobble.x)) == "chatters"
+    swing = make_trajectory(x=0.05 * np.sin(t), y=0 * t, theta=0 * t, theta_ref=0 * t)
+    assert behaviour(swing, np.abs(swing.x)) == "oscillates"
+    away = make_trajectory(x=0.01 + t, y=0 * t, theta=0 * t, theta_ref=0 * t)
+    assert behaviour(away, np.abs(away.x)) == "diverges"

@@ -27,4 +27,4 @@ def test_markdown_table_units():
                "final_lateral_error_m": -0.001, "rms_position_error_tail_m": 0.0, "final_heading_error_rad": 0.5,
                "solve_time_median_s": 2e-4, "solve_time_p99_s": 3e-4}
     table = markdown_table([("run", metrics)])
-    assert "| run | 12.300 | 100.000 | 2.000 | -1.000 | 0.000 | 0.5000 | 200 | 300 |" in table
+    assert "| run | 12.300 | 100.000 | 2.000 | -1.000 | 0.000 | 0.5000 | 200 | 300 | — |" in table

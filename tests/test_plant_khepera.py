@@ -73,3 +73,16 @@ def test_closed_loop_on_the_twin_goes_through_the_ekf():
     assert np.hypot(trajectory.x[-1] - 0.45, trajectory.y[-1] - 0.45) < 0.01
     with pytest.raises(ProblemError, match="continuous-time controller needs the ideal plant"):
         run(configure(load_problem("ebcuf_origin"), "ebcuf-c", ["plant=khepera"]), "ebcuf-c")
+
+
+def test_twin_experiment_reports_which_ebcuf_poles_settle():
+    from nmpc_khepera.sweep import EXPERIMENTS, run_experiment
+
+    experiment = EXPERIMENTS.load("twin_experiments")
+    runs = tuple(r for r in experiment.runs if r.group in ("ebcuf_twin_kp15", "ebcuf_twin_kp20", "ebcuf_twin_kp5")
+                 and r.label.endswith(("-1", "-5")))
+    results = run_experiment(type(experiment)(experiment.name, experiment.description, runs), progress=False)
+    behaviour = {r.spec.label: r.metrics["behaviour"] for r in results}
+    assert behaviour["Kp 5, poles -1"] in ("settles", "chatters")  # Kp·Ts = 0.8
+    assert behaviour["Kp 15, poles -1"] == behaviour["Kp 20, poles -1"] == "oscillates"  # Kp·Ts ≥ 2
+    assert all(behaviour[f"Kp {kp}, poles -5"] == "diverges" for kp in (5, 15, 20))

@@ -273,14 +273,12 @@ def parse_value(text: str) -> float | int | Vector | str:
             return tuple(float(p) for p in parts)
         except ValueError:
             return text
-    try:
-        return int(text)
-    except ValueError:
-        pass
-    try:
-        return float(text)
-    except ValueError:
-        return text
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            continue
+    return text
 
 
 def parse_vector(text: str, name: str, length: int) -> Vector:

@@ -185,6 +185,15 @@ class SyntheticCamera:
                                    flags=cv2.INTER_LINEAR, borderValue=0).astype(float) / 255.0
         canvas[:] = canvas * (1 - mask) + warped * mask
 
+    def _expose(self, canvas: np.ndarray) -> np.ndarray:
+        """Uneven light, lens blur and sensor noise, then 8-bit grey levels."""
+        canvas = canvas * self._light
+        if self.blur_sigma > 0:
+            canvas = cv2.GaussianBlur(canvas, (0, 0), self.blur_sigma)
+        if self.noise_sigma > 0:
+            canvas = canvas + self._rng.normal(0.0, self.noise_sigma, canvas.shape)
+        return np.clip(np.round(canvas), 0, 255).astype(np.uint8)
+
     def render(self, pose, hide_dot: bool = False) -> np.ndarray:
         """A uint8 frame (height × width) of the robot at ``pose`` = (x, y, θ); ``hide_dot`` covers the small dot."""
         look = self.robot
@@ -200,21 +209,11 @@ class SyntheticCamera:
                 self._fill(canvas, self._polygon(small, look.small_dot_radius, look.plate_height), look.black)
         else:
             self._draw_marker(canvas, (x, y, theta))
-        canvas = canvas * self._light
-        if self.blur_sigma > 0:
-            canvas = cv2.GaussianBlur(canvas, (0, 0), self.blur_sigma)
-        if self.noise_sigma > 0:
-            canvas = canvas + self._rng.normal(0.0, self.noise_sigma, canvas.shape)
-        return np.clip(np.round(canvas), 0, 255).astype(np.uint8)
+        return self._expose(canvas)
 
     def render_points(self, points_xy, radius: float = 0.004) -> np.ndarray:
         """A calibration frame: white discs on the floor (z = 0) at the given points."""
         canvas = np.full((self.model.height, self.model.width), float(self.floor_level))
         for point in np.asarray(points_xy, dtype=float):
             self._fill(canvas, self._polygon(point, radius, 0.0), self.robot.white)
-        canvas = canvas * self._light
-        if self.blur_sigma > 0:
-            canvas = cv2.GaussianBlur(canvas, (0, 0), self.blur_sigma)
-        if self.noise_sigma > 0:
-            canvas = canvas + self._rng.normal(0.0, self.noise_sigma, canvas.shape)
-        return np.clip(np.round(canvas), 0, 255).astype(np.uint8)
+        return self._expose(canvas)

@@ -81,10 +81,11 @@ class KheperaEmulator:
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError as exc:  # already closed by an injected disconnect
+                    log.debug("emulator: closing fd %d: %s", fd, exc)
 
     def true_pose(self) -> np.ndarray:
         """The emulated robot's pose now (the physics advanced to the present)."""

@@ -332,7 +332,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     import cv2
 
-    image = cv2.imread(str(args.image), cv2.IMREAD_GRAYSCALE)
+    image = cv2.imread(str(args.image), cv2.IMREAD_GRAYSCALE) if args.image.is_file() else None
     if image is None:
         raise ProblemError(f"--image: cannot read {args.image} as an image")
     try:

@@ -17,6 +17,7 @@ from .base import Controller
 from .linear_mpc import LinearMpc
 from .linear_mpc_qp import QpLinearMpc
 from .nmpc import Nmpc
+from .baselines import DynamicFeedbackLinearisation, Kanayama
 from .ebcuf import Ebcuf
 from .rti import RealTimeIteration
 
@@ -94,6 +95,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "ebcuf-d": ControllerSpec(Ebcuf, "EBCUF case D: reduced-order observer of ẋ, ẏ (§4.4.4)", {"case": "d"}),
     "ebcuf-track": ControllerSpec(Ebcuf, "flatness-based tracking: reference feedforward plus EBCUF feedback",
                                   {"case": "track"}),
+    "kanayama": ControllerSpec(Kanayama, "Kanayama's tracking law (baseline)"),
+    "dfl": ControllerSpec(DynamicFeedbackLinearisation, "dynamic feedback linearisation (baseline)"),
 }  # fmt: skip
 
 

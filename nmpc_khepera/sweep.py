@@ -20,8 +20,11 @@ from __future__ import annotations
 import concurrent.futures
 import csv
 import dataclasses
+import hashlib
 import json
 import multiprocessing
+import os
+import shutil
 import signal
 import sys
 import time
@@ -149,8 +152,51 @@ def validate(experiment: Experiment, extra_dirs: Iterable[Path] = ()) -> None:
         checked_controller(spec.build(extra_dirs), spec.controller)
 
 
+class ResumeStore:
+    """Finished runs of an unfinished sweep, one file pair per run, so an interrupted sweep resumes.
+
+    The folder is keyed by a hash of the experiment's runs: a changed experiment starts afresh.
+    """
+
+    def __init__(self, folder: Path, experiment: Experiment) -> None:
+        self.folder = Path(folder)
+        key = hashlib.sha256(repr(experiment.runs).encode()).hexdigest()[:16]
+        manifest = self.folder / "manifest.json"
+        try:
+            fresh = json.loads(manifest.read_text()).get("key") != key
+        except (OSError, ValueError):
+            fresh = True
+        if fresh:
+            shutil.rmtree(self.folder, ignore_errors=True)
+            self.folder.mkdir(parents=True, exist_ok=True)
+            manifest.write_text(json.dumps({"key": key, "experiment": experiment.name}))
+
+    def load(self) -> dict[int, tuple[dict, Trajectory]]:
+        """The runs finished so far, by index."""
+        finished = {}
+        for path in sorted(self.folder.glob("run-*.json")):
+            index = int(path.stem.split("-")[1])
+            csv_path = path.with_suffix(".csv")
+            if csv_path.is_file():
+                finished[index] = (json.loads(path.read_text()), Trajectory.read_csv(csv_path))
+        return finished
+
+    def save(self, index: int, metrics: dict, trajectory: Trajectory) -> None:
+        """Record one finished run (the JSON last: it marks the pair complete)."""
+        csv_path = self.folder / f"run-{index:05d}.csv"
+        trajectory.write_csv(csv_path)
+        scratch = self.folder / f".run-{index:05d}.json"
+        scratch.write_text(json.dumps(metrics))
+        os.replace(scratch, self.folder / f"run-{index:05d}.json")
+
+    def discard(self) -> None:
+        """Remove the store once the sweep's results are written."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
 def run_experiment(
-    experiment: Experiment, workers: int = 1, extra_dirs: Sequence[Path] = (), progress: bool = True
+    experiment: Experiment, workers: int = 1, extra_dirs: Sequence[Path] = (), progress: bool = True,
+    store: ResumeStore | None = None,
 ) -> list[RunResult]:
     """Run every run of ``experiment``; results in the experiment's order.
 
@@ -158,6 +204,8 @@ def run_experiment(
     ----------
     workers : int
         Worker processes; 1 runs in this process.
+    store : ResumeStore, optional
+        Where finished runs are kept as they finish, and taken from when resuming.
     """
     if workers < 1:
         raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
@@ -166,11 +214,27 @@ def run_experiment(
     bar = ProgressBar(len(specs), f"sweep {experiment.name}") if progress else None
     dirs = tuple(Path(d) for d in extra_dirs)
     outcomes: list[tuple[dict, Trajectory] | None] = [None] * len(specs)
+    if store is not None:
+        for index, outcome in store.load().items():
+            if index < len(specs):
+                outcomes[index] = outcome
+    pending = [index for index, outcome in enumerate(outcomes) if outcome is None]
+    finished = len(specs) - len(pending)
+    if bar and finished:
+        bar.update(finished)
+
+    def record(index: int, outcome) -> None:
+        nonlocal finished
+        outcomes[index] = outcome
+        if store is not None:
+            store.save(index, *outcome)
+        finished += 1
+        if bar:
+            bar.update(finished)
+
     if workers == 1:
-        for index, spec in enumerate(specs):
-            outcomes[index] = _execute(spec, dirs)
-            if bar:
-                bar.update(index + 1)
+        for index in pending:
+            record(index, _execute(specs[index], dirs))
     else:
         # "spawn": fresh interpreters, the same behaviour on every platform. Workers ignore Ctrl-C:
         # the parent cancels the pending runs and ends the workers itself.
@@ -178,11 +242,9 @@ def run_experiment(
         pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
                                                       initializer=_ignore_interrupts)
         try:
-            futures = {pool.submit(_execute, spec, dirs): index for index, spec in enumerate(specs)}
-            for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
-                outcomes[futures[future]] = future.result()
-                if bar:
-                    bar.update(done)
+            futures = {pool.submit(_execute, specs[index], dirs): index for index in pending}
+            for future in concurrent.futures.as_completed(futures):
+                record(futures[future], future.result())
         except BaseException:
             for process in list(getattr(pool, "_processes", {}).values()):
                 process.terminate()
@@ -226,10 +288,21 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
 
 def sweep(experiment: Experiment, out: Path, workers: int = 1, extra_dirs: Sequence[Path] = (),
           progress: bool = True) -> list[RunResult]:
-    """Run ``experiment`` and write its results into ``out`` (whole, or not at all)."""
-    results = run_experiment(experiment, workers, extra_dirs, progress)
+    """Run ``experiment`` and write its results into ``out`` (whole, or not at all).
+
+    Finished runs are kept in ``.<out>.partial`` next to ``out`` until the end, so running the same
+    sweep again after an interruption resumes where it stopped.
+    """
+    out = Path(out)
+    if workers < 1:
+        raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
+    validate(experiment, extra_dirs)  # before anything is written
+    out.parent.mkdir(parents=True, exist_ok=True)
+    store = ResumeStore(out.parent / f".{out.name}.partial", experiment)
+    results = run_experiment(experiment, workers, extra_dirs, progress, store)
     with atomic_directory(out) as scratch:
         summary = write_results(experiment, results, scratch)
+    store.discard()
     print(summary)
     return results
 

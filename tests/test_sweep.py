@@ -74,3 +74,38 @@ def test_progress_bar_in_a_log(tmp_path):
     log.seek(0)
     lines = log.read().splitlines()
     assert len(lines) == 11 and lines[-1].startswith("sweep x [") and "20/20" in lines[-1]
+
+
+def test_an_interrupted_sweep_resumes_to_the_same_results(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    experiment_file = tmp_path / "slow.py"
+    experiment_file.write_text(
+        "from nmpc_khepera.sweep import Experiment, RunSpec\n"
+        "EXPERIMENT = Experiment('slow', 'six NMPC runs', tuple(RunSpec(f'r{i}', 'sine', 'nmpc', "
+        "('steps=250', f'x0=0.0{i},0.04,0.7')) for i in range(6)))\n"
+    )
+    command = [sys.executable, "-m", "nmpc_khepera", "sweep", str(experiment_file), "--out", str(tmp_path / "a")]
+    partial = tmp_path / ".a.partial"
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(list(partial.glob("run-*.json"))) < 2:
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)  # killed half way: no clean-up at all
+    process.wait()
+    done_before = len(list(partial.glob("run-*.json")))
+    assert 2 <= done_before < 6 and not (tmp_path / "a").exists()
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    assert not partial.exists()
+    uninterrupted = [sys.executable, "-m", "nmpc_khepera", "sweep", str(experiment_file), "--out", str(tmp_path / "b")]
+    subprocess.run(uninterrupted, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def rows(folder):
+        table = list(csv.DictReader(open(folder / "results.csv")))
+        return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in table]
+
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")

@@ -34,6 +34,23 @@ def controller_grid() -> Experiment:
     return Experiment("all_controllers", "every controller on every built-in problem", runs)
 
 
+def _reduced(experiment: Experiment, steps: int | None) -> Experiment:
+    """The experiment file's REDUCED grid (shortened further for smoke tests)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("linear_vs_nonlinear", EXPERIMENTS.files()["linear_vs_nonlinear"])
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    reduced = module.REDUCED
+    return reduced.with_overrides(f"steps={steps}") if steps is not None else reduced
+
+
+def _group_results(results):
+    from .report import _by_group
+
+    return _by_group(results)
+
+
 def run_demo(out: Path, steps: int | None = None, workers: int = 2) -> str:
     """Run the grid and the thesis experiments into ``out``; return (and print) the summary.
 
@@ -51,13 +68,25 @@ def run_demo(out: Path, steps: int | None = None, workers: int = 2) -> str:
         with atomic_directory(folder) as scratch:
             summaries.append(write_results(experiment, results, scratch))
     from .estimation.vision_demo import run_vision_demo
+    from .report import conclusions, write_report
 
     with atomic_directory(out / "vision") as scratch:
         vision = run_vision_demo(scratch, count=12)
     summaries.append("## vision: detectors on synthetic 640×480 frames\n\n" + vision)
+    # The headline: a reduced linear-vs-nonlinear comparison with its report.
+    headline = EXPERIMENTS.load("linear_vs_nonlinear")
+    reduced = _reduced(headline, steps)
+    results = run_experiment(reduced, workers)
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_directory(out / "report") as scratch:
+        report = write_report(reduced, results, scratch, scratch / "report.md")
+    (out / "report.md").write_text(report.replace("](", "](report/"))
+    summaries.insert(0, "## Headline: linear vs nonlinear vs flatness (reduced grid)\n\n"
+                     + conclusions(_group_results(results)))
     summary = "# nmpc_khepera demo\n\n" + "\n".join(summaries)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.md").write_text(summary)
     print(summary)
+    print(f"report: {out / 'report.md'}")
     print(f"wrote {out}/ in {time.perf_counter() - started:.1f} s", file=sys.stderr)
     return summary

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .command import Status
-from .model import wrap_angle
+from .model import AXLE_LENGTH_M, wrap_angle
 from .trajectory import Trajectory
 
 #: Metrics that depend on the machine, left out when runs are compared for equality.
@@ -54,6 +54,19 @@ def behaviour(trajectory: Trajectory, position: np.ndarray) -> str:
     return "oscillates"
 
 
+#: A run has settled once the position error stays below this, m.
+SETTLING_BAND_M = 0.005
+
+
+def settling_time(t: np.ndarray, position: np.ndarray, band: float = SETTLING_BAND_M) -> float:
+    """The first time after which the position error stays below ``band`` (inf if it never does)."""
+    outside = np.flatnonzero(~(position < band))
+    if outside.size == 0:
+        return 0.0
+    last = outside[-1]
+    return float(t[last + 1]) if last + 1 < len(t) else float("inf")
+
+
 def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
                     wheel_limit: float = float("inf")) -> dict:
     """The ``metrics.json`` object of a run.
@@ -61,7 +74,9 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
     "Tail" is the second half of the run (t ≥ t_N / 2). Solve-time statistics
     cover the samples where the controller ran (not the final stop).
     ``wheel_limit_exceeded_steps`` counts commands with a wheel faster than
-    ``wheel_limit`` (beyond a relative 1e-9).
+    ``wheel_limit`` (beyond a relative 1e-9). ``control_effort`` is
+    ∫ v² + (L ω / 2)² dt, the mean squared wheel speed's integral (m²/s);
+    ``omega_sign_changes_last_2s`` measures chatter near the end.
     """
     errors = tracking_errors(trajectory)
     position = errors["position"]
@@ -86,6 +101,11 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         "solve_time_max_s": float(np.max(solve_times)),
         "status_counts": {str(s): int(c) for s, c in zip(statuses, counts)},
         "behaviour": behaviour(trajectory, position),
+        "settling_time_s": settling_time(trajectory.t, position),
+        "control_effort": float(np.sum((trajectory.v[:-1] ** 2 + (AXLE_LENGTH_M / 2 * trajectory.omega[:-1]) ** 2)
+                                       * np.diff(trajectory.t))),
+        "omega_sign_changes_last_2s": int(np.sum(np.diff(np.sign(trajectory.omega[(trajectory.t >=
+                                                                               trajectory.t[-1] - 2.0)][:-1])) != 0)),
         "wheel_speed_limit_m_s": float(wheel_limit),
         "wheel_limit_exceeded_steps": int(np.sum(
             np.maximum(np.abs(trajectory.v_left), np.abs(trajectory.v_right)) > wheel_limit * (1 + 1e-9))),

@@ -58,6 +58,8 @@ class RunSpec:
         ``KEY=VALUE`` assignments, as for ``--set``.
     group : str
         Runs of one group are overlaid in one set of figures.
+    seed : int
+        Seed of the plant's randomness (the twin's camera noise and drops).
     """
 
     label: str
@@ -65,6 +67,7 @@ class RunSpec:
     controller: str
     overrides: tuple[str, ...] = ()
     group: str = "all"
+    seed: int = 0
 
     def build(self, extra_dirs: Iterable[Path] = ()) -> Problem:
         """The problem as the controller runs it: its defaults, then the overrides (validated)."""
@@ -110,8 +113,10 @@ def _ignore_interrupts() -> None:
 
 def _execute(spec: RunSpec, extra_dirs: tuple[Path, ...]) -> tuple[dict, Trajectory]:
     problem = spec.build(extra_dirs)
-    trajectory, _ = run(problem, spec.controller)
-    return run_metrics(problem, spec.controller, trajectory), trajectory
+    trajectory, _ = run(problem, spec.controller, spec.seed)
+    metrics = run_metrics(problem, spec.controller, trajectory)
+    metrics["seed"] = spec.seed
+    return metrics, trajectory
 
 
 class ProgressBar:
@@ -265,11 +270,13 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
     metric_keys = [key for key in results[0].metrics if key not in ("problem", "controller")]
     with open(directory / "results.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
-        writer.writerow(["group", "label", "problem", "controller", "overrides", *metric_keys])
+        metric_keys = [key for key in metric_keys if key != "seed"]
+        writer.writerow(["group", "label", "problem", "controller", "overrides", "seed", *metric_keys])
         for result in results:
             spec = result.spec
             values = [json.dumps(v) if isinstance(v, dict) else v for v in (result.metrics[k] for k in metric_keys)]
-            writer.writerow([spec.group, spec.label, spec.problem, spec.controller, ";".join(spec.overrides), *values])
+            writer.writerow([spec.group, spec.label, spec.problem, spec.controller, ";".join(spec.overrides),
+                             spec.seed, *values])
     sections = [f"# {experiment.name}: {experiment.description}\n", "Errors in mm, solve times in µs.\n"]
     for group in experiment.groups:
         members = [r for r in results if r.spec.group == group]

@@ -64,3 +64,19 @@ def test_behaviour_of_fixed_target_runs():
     assert behaviour(swing, np.abs(swing.x)) == "oscillates"
     away = make_trajectory(x=0.01 + t, y=0 * t, theta=0 * t, theta_ref=0 * t)
     assert behaviour(away, np.abs(away.x)) == "diverges"
+
+
+def test_settling_time_effort_and_chatter():
+    from nmpc_khepera.metrics import settling_time
+
+    t = np.arange(6) * 1.0
+    assert settling_time(t, np.array([0.02, 0.01, 0.004, 0.006, 0.001, 0.0])) == 4.0
+    assert settling_time(t, np.full(6, 0.001)) == 0.0
+    assert settling_time(t, np.full(6, 0.1)) == float("inf")
+    tr = make_trajectory(x=[0, 0, 0, 0, 0], y=[0] * 5, theta=[0] * 5, theta_ref=[0] * 5)
+    tr.v[:] = [0.1, 0.1, 0.1, 0.1, 0.0]
+    tr.omega[:] = [1.0, -1.0, 1.0, -1.0, 0.0]
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5)
+    expected = 4 * 0.5 * (0.1**2 + (0.053 / 2) ** 2)
+    assert m["control_effort"] == pytest.approx(expected)
+    assert m["omega_sign_changes_last_2s"] == 3

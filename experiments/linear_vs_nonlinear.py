@@ -1,0 +1,72 @@
+"""Linear vs nonlinear MPC vs flatness vs classical baselines, on the ideal plant and the Khepera twin.
+
+Run with ``nmpc-khepera sweep linear_vs_nonlinear --workers 2`` and then
+``python -m nmpc_khepera.report out/sweep-linear_vs_nonlinear``; ``make demo``
+runs a reduced grid (``REDUCED``) and writes ``out/report.md``.
+
+Every cell of the report comes from these runs: groups are (scenario, plant),
+labels are "controller sSEED".
+"""
+
+from nmpc_khepera import thesis
+from nmpc_khepera.problem import load_problem
+from nmpc_khepera.sweep import Experiment, RunSpec, main
+
+#: Controllers on every scenario; EBCUF case C only on fixed targets, ebcuf-track only on moving ones.
+CONTROLLERS = ("lmpc-thetaref", "lmpc-du", "lmpc-qp", "nmpc", "nmpc-rti", "kanayama", "dfl")
+#: (name, problem, extra overrides)
+SCENARIOS = (
+    *((f"point_{case}", "point_to_point", (f"x0={','.join(f'{v:.17g}' for v in x0)}",))
+      for case, x0 in thesis.INITIAL_STATES.items()),
+    ("sine", "sine", ()),
+    ("circle", "circle", ()),
+    ("figure_eight", "figure_eight", ()),
+    ("x_axis", "x_axis", ()),
+)
+#: (name, overrides, sample time or None for the problem's own)
+PLANTS = (
+    ("ideal", ("plant=ideal",), None),
+    ("twin_120ms", ("plant=khepera",), 0.12),
+    ("twin_160ms", ("plant=khepera",), 0.16),
+    ("twin_20ms", ("plant=khepera",), 0.02),
+)
+SEEDS = tuple(range(10))
+
+
+def grid(controllers=CONTROLLERS, scenarios=SCENARIOS, plants=PLANTS, seeds=SEEDS, duration=None) -> tuple:
+    """The runs of a comparison grid (``duration`` in s shortens every run)."""
+    runs = []
+    for scenario, problem_name, extra in scenarios:
+        base = load_problem(problem_name)
+        point = base.reference.kind == "point"
+        names = (*controllers, "ebcuf-c" if point else "ebcuf-track")
+        for plant, plant_overrides, ts in plants:
+            dt = ts or base.dt
+            length = duration or base.steps * base.dt
+            timing = (f"dt={dt!r}", f"steps={max(int(round(length / dt)), 1)}")
+            twin = plant != "ideal"
+            for name in names:
+                ebcuf_time = ("controller.time_base=sampled",) if name.startswith("ebcuf") and twin else ()
+                for seed in (seeds if twin else seeds[:1]):  # the ideal plant is deterministic
+                    runs.append(RunSpec(f"{name} s{seed}", problem_name, name,
+                                        (*plant_overrides, *timing, *extra, *ebcuf_time),
+                                        f"{scenario} / {plant}", seed))
+    return tuple(runs)
+
+
+EXPERIMENT = Experiment(
+    name="linear_vs_nonlinear",
+    description="linear MPC family, NMPC, RTI, EBCUF and baselines on the ideal plant and the twin, 10 seeds",
+    runs=grid(),
+)
+
+#: The headline of ``make demo``: a few controllers, two scenarios, the ideal plant and the 120 ms twin, 3 seeds.
+REDUCED = Experiment(
+    name="linear_vs_nonlinear_reduced",
+    description="reduced comparison for the demo: 2 scenarios, ideal plant and 120 ms twin, 3 seeds",
+    runs=grid(controllers=("lmpc-thetaref", "nmpc-rti", "kanayama"),
+              scenarios=(SCENARIOS[0], SCENARIOS[5]), plants=PLANTS[:2], seeds=(0, 1, 2), duration=8.0),
+)
+
+if __name__ == "__main__":
+    raise SystemExit(main(EXPERIMENT))

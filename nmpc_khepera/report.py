@@ -1,0 +1,157 @@
+"""The comparison report: tables as mean ± std over seeds, figures, and conclusions computed from the runs.
+
+Every number in ``report.md`` is computed here from the runs' metrics: the
+report has no hand-typed figures. Runs are grouped by their sweep group
+(scenario / plant); a controller's label is "NAME sSEED".
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .plotting import plot_all  # noqa: E402
+
+#: (column title, metric key, scale, format)
+COLUMNS = (
+    ("RMS pos. [mm]", "rms_position_error_m", 1e3, "{:.2f}"),
+    ("final pos. [mm]", "final_position_error_m", 1e3, "{:.2f}"),
+    ("abs. final θ [rad]", "final_heading_error_rad", 1.0, "{:.3f}"),
+    ("settling [s]", "settling_time_s", 1.0, "{:.2f}"),
+    ("effort [m²/s]", "control_effort", 1.0, "{:.4f}"),
+    ("ω sign changes, last 2 s", "omega_sign_changes_last_2s", 1.0, "{:.1f}"),
+    ("solve median [µs]", "solve_time_median_s", 1e6, "{:.0f}"),
+    ("solve p99 [µs]", "solve_time_p99_s", 1e6, "{:.0f}"),
+)
+
+
+def _controller(label: str) -> str:
+    return label.rsplit(" s", 1)[0]
+
+
+def _by_group(results) -> dict[str, dict[str, list]]:
+    groups: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for result in results:
+        groups[result.spec.group][_controller(result.spec.label)].append(result)
+    return groups
+
+
+def _cell(values: np.ndarray, scale: float, fmt: str) -> str:
+    values = np.asarray(values, dtype=float) * scale
+    finite = values[np.isfinite(values)]
+    if finite.size < values.size:
+        return "∞" if finite.size == 0 else fmt.format(finite.mean()) + f" ({values.size - finite.size} ∞)"
+    if values.size == 1:
+        return fmt.format(values[0])
+    return f"{fmt.format(values.mean())} ± {fmt.format(values.std(ddof=1))}"
+
+
+def _metric(runs, key: str) -> np.ndarray:
+    values = np.array([r.metrics[key] for r in runs], dtype=float)
+    return np.abs(values) if key == "final_heading_error_rad" else values
+
+
+def group_table(runs_by_controller: dict[str, list]) -> str:
+    """One group's table: a row per controller, mean ± std over its seeds."""
+    header = "| controller | seeds | " + " | ".join(c[0] for c in COLUMNS) + " |"
+    rule = "|---|---:|" + "---:|" * len(COLUMNS)
+    rows = [header, rule]
+    for name, runs in runs_by_controller.items():
+        cells = [_cell(_metric(runs, key), scale, fmt) for _, key, scale, fmt in COLUMNS]
+        rows.append(f"| {name} | {len(runs)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def conclusions(groups: dict[str, dict[str, list]]) -> str:
+    """A short paragraph, every number computed from the runs."""
+    lines = []
+    for group, by_controller in groups.items():
+        means = {name: float(np.mean(_metric(runs, "rms_position_error_m"))) for name, runs in by_controller.items()}
+        best = min(means, key=means.get)
+        worst = max(means, key=means.get)
+        lines.append(f"- {group}: lowest mean RMS error {best} ({means[best] * 1e3:.2f} mm), highest {worst} "
+                     f"({means[worst] * 1e3:.2f} mm).")
+    ratios = []
+    for by_controller in groups.values():
+        if "nmpc-rti" in by_controller and "lmpc-thetaref" in by_controller:
+            ratios.append(np.mean(_metric(by_controller["lmpc-thetaref"], "rms_position_error_m"))
+                          / max(np.mean(_metric(by_controller["nmpc-rti"], "rms_position_error_m")), 1e-12))
+    if ratios:
+        lines.append(f"- Over {len(ratios)} scenario/plant groups, lmpc-thetaref's mean RMS error is "
+                     f"{np.median(ratios):.1f} × nmpc-rti's (median of the ratios; range {min(ratios):.1f} … "
+                     f"{max(ratios):.1f}).")
+    return "\n".join(lines) + "\n"
+
+
+def boxplot(groups: dict[str, dict[str, list]], path: Path) -> Path:
+    """RMS position error per controller and group, over the seeds."""
+    fig, axes = plt.subplots(len(groups), 1, figsize=(8, 2.6 * len(groups)), squeeze=False)
+    for ax, (group, by_controller) in zip(axes[:, 0], groups.items()):
+        names = list(by_controller)
+        ax.boxplot([_metric(by_controller[n], "rms_position_error_m") * 1e3 for n in names])
+        ax.set_xticks(range(1, len(names) + 1), names)
+        ax.set_ylabel("RMS position error [mm]")
+        ax.set_title(group)
+        ax.set_yscale("log")
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(axis="x", labelrotation=20)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def solve_histogram(results, path: Path) -> Path:
+    """Histogram of per-step solve times per controller (all runs), log scale."""
+    times: dict[str, list] = defaultdict(list)
+    for result in results:
+        stamps = result.trajectory.solve_time_s[:-1]
+        times[_controller(result.spec.label)].extend(stamps[stamps > 0].tolist())
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    edges = np.logspace(-6, -1, 60)
+    for name, values in times.items():
+        if values:
+            ax.hist(np.asarray(values), bins=edges, histtype="step", lw=1.4, label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("solve time per step [s]")
+    ax.set_ylabel("steps")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("controller step times")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def write_report(experiment, results: Sequence, directory: Path, report_path: Path | None = None) -> str:
+    """Write the figures into ``directory`` and ``report.md`` (or ``report_path``); return the Markdown.
+
+    Links in the report are relative to the report file's folder.
+    """
+    directory = Path(directory)
+    report_path = Path(report_path) if report_path is not None else directory / "report.md"
+    link = "" if report_path.parent.resolve() == directory.resolve() else f"{directory.name}/"
+    groups = _by_group(results)
+    sections = [f"# {experiment.name}\n\n{experiment.description}\n",
+                "Tables: mean ± standard deviation over the seeds (the ideal plant is deterministic: one seed).\n"]
+    for index, (group, by_controller) in enumerate(groups.items()):
+        folder = directory / f"group_{index:02d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        first = [(name, runs[0].trajectory) for name, runs in by_controller.items()]
+        plot_all(first, folder, group)
+        sections.append(f"## {group}\n\n{group_table(by_controller)}\n![paths]({link}{folder.name}/path.png)\n")
+    boxplot(groups, directory / "rms_boxplot.png")
+    solve_histogram(results, directory / "solve_times.png")
+    sections.append(f"## Distributions\n\n![RMS errors]({link}rms_boxplot.png)\n\n![solve times]({link}solve_times.png)\n")
+    sections.append("## Conclusions\n\n" + conclusions(groups))
+    text = "\n".join(sections)
+    report_path.write_text(text)
+    return text

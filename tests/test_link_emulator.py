@@ -29,9 +29,10 @@ def test_driver_talks_to_the_emulator_through_pyserial():
 
 
 def test_garbled_and_dropped_replies_are_retried_and_counted():
-    with KheperaEmulator(faults=Faults(garble_rate=0.3, drop_rate=0.1), seed=1) as emulator:
-        link = SerialLink(emulator.port, timeout=0.05, retries=8)
-        for _ in range(30):
+    # Generous timeout and retries: under load a slow reply must not look like a lost one too often.
+    with KheperaEmulator(faults=Faults(garble_rate=0.3, drop_rate=0.2), seed=1) as emulator:
+        link = SerialLink(emulator.port, timeout=0.2, retries=20)
+        for _ in range(40):
             assert link.read_speed() == (0, 0)
         assert link.garbled > 0 and link.timeouts > 0
         link.close()

@@ -118,7 +118,6 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
     controller.reset(problem)
     reference = problem.reference
     command = Command.stop()
-    watchdog.start()
     started = time.monotonic()
     try:
         for k in range(problem.steps):
@@ -140,6 +139,8 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
             for index, (l_units, r_units, duration) in enumerate(segments):
                 link.set_speed(l_units, r_units)
                 watchdog.fed()
+                if not watchdog.is_alive():  # armed once the robot has a command to keep to
+                    watchdog.start()
                 if index < len(segments) - 1:
                     time.sleep(duration)
             row = {"t": t, "v": command.v, "omega": command.omega, "status": command.info.status.value,
@@ -161,7 +162,8 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
                                  f"misses={record.deadline_misses}")
     finally:
         link.stop()
-        watchdog.finish()
+        if watchdog.is_alive():
+            watchdog.finish()
         record.watchdog_trips = watchdog.trips
         record.garbled_replies = getattr(link, "garbled", 0)
         if progress and sys.stderr.isatty():

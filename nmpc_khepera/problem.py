@@ -293,6 +293,18 @@ def parse_vector(text: str, name: str, length: int) -> Vector:
     return vector
 
 
+def parse_bool(value, key: str) -> bool:
+    """true/false, yes/no, on/off or 1/0 (any case); :class:`ProblemError` naming ``key`` otherwise."""
+    if isinstance(value, bool):
+        return value
+    lowered = str(value).strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ProblemError(f"{key}: expected true or false, got {value!r}")
+
+
 def _coerce(key: str, hint: Any, text: str) -> Any:
     """Convert the text of ``--set key=text`` to the type of the field."""
     origin = typing.get_origin(hint)
@@ -303,12 +315,7 @@ def _coerce(key: str, hint: Any, text: str) -> Any:
         (inner,) = [a for a in args if a is not type(None)]
         return _coerce(key, inner, text)
     if hint is bool:
-        lowered = text.strip().lower()
-        if lowered in ("1", "true", "yes", "on"):
-            return True
-        if lowered in ("0", "false", "no", "off"):
-            return False
-        raise ProblemError(f"{key}: expected true or false, got {text!r}")
+        return parse_bool(text, key)
     if hint is int:
         try:
             return int(text)

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..command import Command
 from ..errors import ProblemError, UnknownNameError
-from ..problem import Problem
+from ..problem import Problem, parse_bool
 from ..references import Reference
 
 
@@ -32,14 +32,7 @@ def _coerce_param(key: str, hint: Any, value: Any) -> Any:
         except ValueError:
             raise ProblemError(f"{key}: unknown value {value!r}; valid: {', '.join(m.value for m in hint)}") from None
     if hint is bool:
-        if isinstance(value, bool):
-            return value
-        text = str(value).strip().lower()
-        if text in ("1", "true", "yes", "on"):
-            return True
-        if text in ("0", "false", "no", "off"):
-            return False
-        raise ProblemError(f"{key}: expected true or false, got {value!r}")
+        return parse_bool(value, key)
     if hint is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)

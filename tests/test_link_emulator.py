@@ -19,10 +19,10 @@ def test_driver_talks_to_the_emulator_through_pyserial():
         link.set_speed(10, 10)
         assert link.read_speed() == (10, 10)
         time.sleep(0.3)
+        assert link.stop() and emulator.commanded == (0, 0)  # stopped first: encoders and pose then agree
         left, right = link.read_position()
         assert left > 0 and abs(left - right) <= 1
         assert emulator.true_pose()[0] == pytest.approx(left * 0.08e-3, abs=2e-4)
-        assert link.stop() and emulator.commanded == (0, 0)
         assert link.garbled == 0 and link.timeouts == 0
         link.close()
         assert emulator.true_pose()[0] > 10 * SPEED_UNIT_M_S * 0.25

@@ -99,12 +99,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem_options(compare)
     compare.add_argument("--controllers", required=True, metavar="A,B,...", help=f"from: {', '.join(CONTROLLERS)}")
 
-    sweep = commands.add_parser("sweep", help="run an experiment's grid of runs in parallel processes")
+    sweep = commands.add_parser("sweep", help="run an experiment's grid of runs in parallel processes or on Dask")
     from .sweep import EXPERIMENTS
 
     sweep.add_argument("experiment", metavar="EXPERIMENT",
                        help=f"experiment name ({', '.join(EXPERIMENTS.files())}) or path to a .py file")
-    sweep.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    sweep.add_argument("--workers", type=int, default=1,
+                       help="worker processes of the local pool or of --dask local (default 1)")
+    sweep.add_argument("--dask", metavar="ADDRESS|local",
+                       help="run on the Dask scheduler at ADDRESS (tcp://HOST:PORT), or 'local' for a loopback "
+                            "LocalCluster; needs the 'cluster' extra")
+    sweep.add_argument("--report", action="store_true",
+                       help="also write the comparison report (report.md with tables and figures)")
     sweep.add_argument("--out", metavar="DIR", type=Path, help="output directory (default out/sweep-EXPERIMENT)")
     sweep.add_argument("--experiments", dest="experiment_dirs", metavar="DIR", type=Path, action="append",
                        default=[], help="extra folder of experiment files (repeatable)")
@@ -263,7 +269,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     experiment = EXPERIMENTS.load(args.experiment, args.experiment_dirs)
     out = args.out or Path("out") / f"sweep-{experiment.name}"
     check_output(out)
-    sweep(experiment, out, args.workers, args.problem_dirs)
+    sweep(experiment, out, args.workers, args.problem_dirs, dask=args.dask, report=args.report)
+    if args.report:
+        print(f"report: {out / 'report.md'}")
     print(f"wrote {out}/", file=sys.stderr)
     return 0
 

@@ -21,7 +21,7 @@ from scipy.integrate import solve_ivp
 from .command import Command, Status
 from .controllers.base import Controller
 from .errors import ProblemError
-from .estimation.kalman import PoseEkf
+from .estimation.kalman import KalmanSettings, PoseEkf
 from .model import UnicycleModel
 from .problem import Problem
 from .trajectory import Trajectory
@@ -30,6 +30,16 @@ log = logging.getLogger(__name__)
 
 #: Called as progress(k, N) after each sample.
 Progress = Callable[[int, int], None]
+
+
+def camera_filter_settings(problem: Problem) -> KalmanSettings:
+    """The EKF's settings for the twin's camera: its measurement noise is the camera's (as calibrated).
+
+    A filter that assumes a better camera than it has gates out good frames and goes stale.
+    """
+    twin = problem.twin
+    # A noiseless camera still gets a small σ, so the covariance stays well conditioned.
+    return KalmanSettings(position_sigma=max(twin.camera_sigma_m, 1e-5), heading_sigma=max(twin.camera_sigma_rad, 1e-4))
 
 
 def simulate(problem: Problem, controller: Controller, plant, progress: Progress | None = None) -> Trajectory:
@@ -68,7 +78,7 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
     controller.reset(problem)
     state = plant.reset(problem.x0)
     # With a camera (the twin), the controller sees the EKF's estimate of the measurements, not the truth.
-    estimator = PoseEkf(axle_length=problem.model.axle_length) if measuring else None
+    estimator = PoseEkf(camera_filter_settings(problem), problem.model.axle_length) if measuring else None
     model = UnicycleModel(problem.model.axle_length)
     measured = np.full((steps + 1, 3), np.nan) if measuring else None
     estimated = np.full((steps + 1, 3), np.nan) if measuring else None

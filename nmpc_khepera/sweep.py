@@ -18,10 +18,12 @@ and rows are written in the experiment's order.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import csv
 import dataclasses
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
 import shutil
@@ -30,7 +32,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 from .catalog import Catalog
 from .controllers import checked_controller, configure
@@ -111,9 +113,26 @@ def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+@contextlib.contextmanager
+def _per_step_warnings_muted() -> Iterator[None]:
+    """Mute the package's per-step warnings (stops, fallbacks) for one run of a sweep.
+
+    Across thousands of runs they would bury the progress bar; every such step is
+    counted in the run's ``status_counts`` in ``results.csv`` instead. Errors still show.
+    """
+    logger = logging.getLogger("nmpc_khepera")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _execute(spec: RunSpec, extra_dirs: tuple[Path, ...]) -> tuple[dict, Trajectory]:
     problem = spec.build(extra_dirs)
-    trajectory, _ = run(problem, spec.controller, spec.seed)
+    with _per_step_warnings_muted():
+        trajectory, _ = run(problem, spec.controller, spec.seed)
     metrics = run_metrics(problem, spec.controller, trajectory)
     metrics["seed"] = spec.seed
     return metrics, trajectory
@@ -194,23 +213,57 @@ class ResumeStore:
         scratch.write_text(json.dumps(metrics))
         os.replace(scratch, self.folder / f"run-{index:05d}.json")
 
+    @property
+    def empty(self) -> bool:
+        """True while no run has finished."""
+        return not any(self.folder.glob("run-*.json"))
+
     def discard(self) -> None:
         """Remove the store once the sweep's results are written."""
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
+def _completed_in_pool(specs, pending, dirs, workers) -> Iterator[tuple[int, tuple[dict, Trajectory]]]:
+    """Run ``pending`` in ``workers`` spawned processes; yield (index, outcome) as each finishes."""
+    # "spawn": fresh interpreters, the same behaviour on every platform. Workers ignore Ctrl-C:
+    # the parent cancels the pending runs and ends the workers itself.
+    context = multiprocessing.get_context("spawn")
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                  initializer=_ignore_interrupts)
+    try:
+        futures = {pool.submit(_execute, specs[index], dirs): index for index in pending}
+        for future in concurrent.futures.as_completed(futures):
+            yield futures[future], future.result()
+    except BaseException:
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _completed_on_dask(specs, pending, dirs, workers, address) -> Iterator[tuple[int, tuple[dict, Trajectory]]]:
+    """Run ``pending`` on a Dask cluster (``address``, or ``"local"``); yield (index, outcome) as each finishes."""
+    from .cluster import completed, dask_client
+
+    with dask_client(address, workers) as client:
+        yield from completed(client, _execute, [(specs[index], dirs) for index in pending], pending)
+
+
 def run_experiment(
     experiment: Experiment, workers: int = 1, extra_dirs: Sequence[Path] = (), progress: bool = True,
-    store: ResumeStore | None = None,
+    store: ResumeStore | None = None, dask: str | None = None,
 ) -> list[RunResult]:
     """Run every run of ``experiment``; results in the experiment's order.
 
     Parameters
     ----------
     workers : int
-        Worker processes; 1 runs in this process.
+        Worker processes (of the local pool, or of ``dask="local"``); 1 without Dask runs in this process.
     store : ResumeStore, optional
         Where finished runs are kept as they finish, and taken from when resuming.
+    dask : str, optional
+        Run on a Dask cluster: a scheduler address, or ``"local"`` (see :mod:`nmpc_khepera.cluster`).
     """
     if workers < 1:
         raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
@@ -227,35 +280,19 @@ def run_experiment(
     finished = len(specs) - len(pending)
     if bar and finished:
         bar.update(finished)
-
-    def record(index: int, outcome) -> None:
-        nonlocal finished
+    if dask is not None:
+        results = _completed_on_dask(specs, pending, dirs, workers, dask)
+    elif workers == 1:
+        results = ((index, _execute(specs[index], dirs)) for index in pending)
+    else:
+        results = _completed_in_pool(specs, pending, dirs, workers)
+    for index, outcome in results:
         outcomes[index] = outcome
         if store is not None:
             store.save(index, *outcome)
         finished += 1
         if bar:
             bar.update(finished)
-
-    if workers == 1:
-        for index in pending:
-            record(index, _execute(specs[index], dirs))
-    else:
-        # "spawn": fresh interpreters, the same behaviour on every platform. Workers ignore Ctrl-C:
-        # the parent cancels the pending runs and ends the workers itself.
-        context = multiprocessing.get_context("spawn")
-        pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                                      initializer=_ignore_interrupts)
-        try:
-            futures = {pool.submit(_execute, specs[index], dirs): index for index in pending}
-            for future in concurrent.futures.as_completed(futures):
-                record(futures[future], future.result())
-        except BaseException:
-            for process in list(getattr(pool, "_processes", {}).values()):
-                process.terminate()
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown()
     return [RunResult(spec, *outcome) for spec, outcome in zip(specs, outcomes)]
 
 
@@ -294,34 +331,60 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
 
 
 def sweep(experiment: Experiment, out: Path, workers: int = 1, extra_dirs: Sequence[Path] = (),
-          progress: bool = True) -> list[RunResult]:
+          progress: bool = True, dask: str | None = None, report: bool = False) -> list[RunResult]:
     """Run ``experiment`` and write its results into ``out`` (whole, or not at all).
 
     Finished runs are kept in ``.<out>.partial`` next to ``out`` until the end, so running the same
-    sweep again after an interruption resumes where it stopped.
+    sweep again after an interruption resumes where it stopped (with any backend).
+
+    Parameters
+    ----------
+    dask : str, optional
+        A Dask scheduler address, or ``"local"``; None uses the process pool.
+    report : bool
+        Also write the comparison report (:mod:`nmpc_khepera.report`): ``out/report.md``.
     """
     out = Path(out)
     if workers < 1:
         raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
+    if dask is not None:
+        from .cluster import check_address
+
+        check_address(dask)
     validate(experiment, extra_dirs)  # before anything is written
     out.parent.mkdir(parents=True, exist_ok=True)
     store = ResumeStore(out.parent / f".{out.name}.partial", experiment)
-    results = run_experiment(experiment, workers, extra_dirs, progress, store)
+    try:
+        results = run_experiment(experiment, workers, extra_dirs, progress, store, dask)
+    except BaseException:
+        if store.empty:  # nothing to resume: leave nothing behind
+            store.discard()
+        raise
     with atomic_directory(out) as scratch:
         summary = write_results(experiment, results, scratch)
+        if report:
+            from .report import write_report
+
+            write_report(experiment, results, scratch / "report", scratch / "report.md")
     store.discard()
     print(summary)
     return results
 
 
 def main(experiment: Experiment, argv: Sequence[str] | None = None) -> int:
-    """``python experiments/NAME.py [--workers N] [--out DIR]``: an experiment file run as a script."""
+    """``python experiments/NAME.py [--workers N] [--out DIR] [--dask ADDRESS|local] [--report]``."""
     import argparse
 
     parser = argparse.ArgumentParser(description=f"{experiment.name}: {experiment.description}")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("out") / f"sweep-{experiment.name}")
+    parser.add_argument("--dask", metavar="ADDRESS|local")
+    parser.add_argument("--report", action="store_true")
     args = parser.parse_args(argv)
-    sweep(experiment, args.out, args.workers)
+    try:
+        sweep(experiment, args.out, args.workers, dask=args.dask, report=args.report)
+    except ProblemError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     print(f"wrote {args.out}/", file=sys.stderr)
     return 0

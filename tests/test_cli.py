@@ -144,10 +144,12 @@ def test_sweep_command_and_its_errors(capsys, in_tmp, tmp_path_factory):
     assert (in_tmp / "sw" / "results.csv").read_text().count("\n") == 3
     assert "| b |" in out
     for args, needle in [(["sweep", "nosuch"], "unknown name 'nosuch'; valid:"),
-                         (["sweep", "tiny", "--experiments", str(folder), "--workers", "0"], "--workers: must be ≥ 1")]:
+                         (["sweep", "tiny", "--experiments", str(folder), "--workers", "0"], "--workers: must be ≥ 1"),
+                         (["sweep", "tiny", "--experiments", str(folder), "--dask", "nowhere"],
+                          "--dask: expected 'local' or a scheduler address")]:
         code, _, err = invoke(capsys, *args, "--out", "other")
         assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err
-    assert not (in_tmp / "other").exists()
+    assert sorted(p.name for p in in_tmp.iterdir()) == ["sw"]
 
 
 def test_bench_command_small(capsys):

@@ -109,3 +109,54 @@ def test_an_interrupted_sweep_resumes_to_the_same_results(tmp_path):
         return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in table]
 
     assert rows(tmp_path / "a") == rows(tmp_path / "b")
+
+
+WITH_TWIN = Experiment(
+    name="with_twin",
+    description="the small grid plus a seeded twin run",
+    runs=(*SMALL.runs, RunSpec("d s3", "circle", "kanayama", ("plant=khepera", "steps=40"), "g2", seed=3)),
+)
+
+
+def test_dask_local_cluster_and_process_pool_give_identical_metrics(capsys):
+    pytest.importorskip("distributed")
+    pool = run_experiment(WITH_TWIN, workers=2, progress=False)
+    dask = run_experiment(WITH_TWIN, workers=2, progress=True, dask="local")
+    assert comparable(dask) == comparable(pool)
+    assert [r.spec.label for r in dask] == ["a", "b", "c", "d s3"]
+    # The seeded camera noise reached the Dask workers: the twin run is not the ideal one.
+    assert comparable(dask)[3]["rms_position_error_m"] > 0
+    err = capsys.readouterr().err
+    assert "sweep with_twin [" in err and "4/4" in err
+
+
+def test_dask_progress_bar_reaches_the_end(capsys):
+    pytest.importorskip("distributed")
+    run_experiment(SMALL, workers=1, progress=True, dask="local")
+    err = capsys.readouterr().err
+    assert "sweep small [" in err and "3/3" in err
+
+
+def test_dask_without_the_extra_says_how_to_install(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed → ImportError
+    with pytest.raises(ProblemError, match=r"--dask: Dask is not installed; pip install 'nmpc-khepera\[cluster\]'"):
+        sweep(SMALL, tmp_path / "out", progress=False, dask="local")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_dask_bad_address_is_a_clear_error(tmp_path):
+    pytest.importorskip("distributed")
+    with pytest.raises(ProblemError, match="--dask: expected 'local' or a scheduler address"):
+        sweep(SMALL, tmp_path / "out", progress=False, dask="nowhere")
+    with pytest.raises(ProblemError, match="--dask: cannot reach the scheduler at tcp://127.0.0.1:9"):
+        sweep(SMALL, tmp_path / "out2", progress=False, dask="tcp://127.0.0.1:9")
+    assert list(tmp_path.iterdir()) == []  # not even an empty resume store
+
+
+def test_sweep_with_report_writes_report_md(tmp_path):
+    sweep(WITH_TWIN, tmp_path / "out", progress=False, report=True)
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "## g2" in report and "| d | 1 |" in report  # labels "NAME sSEED" group by NAME
+    assert (tmp_path / "out" / "report" / "rms_boxplot.png").is_file() and "](report/rms_boxplot.png)" in report

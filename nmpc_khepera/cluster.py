@@ -1,0 +1,87 @@
+"""Sweeps on a Dask cluster: ``nmpc-khepera sweep EXPERIMENT --dask ADDRESS | local``.
+
+Dask is an optional extra (``pip install 'nmpc-khepera[cluster]'``); nothing
+here is imported by the rest of the package unless ``--dask`` is given.
+
+* ``--dask local`` starts a :class:`distributed.LocalCluster` of ``--workers``
+  single-threaded worker processes bound to the loopback interface (nothing
+  listens on the network), and shuts it down at the end.
+* ``--dask tcp://HOST:PORT`` connects to an existing scheduler. Its workers
+  need this package installed (same version), and every problem or
+  experiment file given by path must be readable at the same path there.
+
+Runs are deterministic, so the results equal the process pool's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Callable, Iterator, Sequence
+
+from .errors import ProblemError
+
+#: The ``--dask`` value that starts a cluster on this machine.
+LOCAL = "local"
+INSTALL_HINT = "pip install 'nmpc-khepera[cluster]' (or: pip install distributed)"
+
+
+def require_distributed():
+    """The ``distributed`` module, or a ProblemError saying how to install it."""
+    try:
+        import distributed
+    except ImportError:
+        raise ProblemError(f"--dask: Dask is not installed; {INSTALL_HINT}") from None
+    return distributed
+
+
+def check_address(address: str) -> None:
+    """Raise a ProblemError unless Dask is installed and ``address`` is ``"local"`` or looks like HOST:PORT."""
+    require_distributed()
+    if address != LOCAL and ":" not in address:
+        raise ProblemError(f"--dask: expected 'local' or a scheduler address like tcp://HOST:8786, got {address!r}")
+
+
+@contextlib.contextmanager
+def dask_client(address: str, workers: int = 1) -> Iterator:
+    """A ``distributed.Client`` for ``address`` (``"local"``: a loopback LocalCluster), closed on exit.
+
+    Parameters
+    ----------
+    address : str
+        ``"local"``, or a scheduler address such as ``tcp://10.0.0.5:8786``.
+    workers : int
+        Worker processes of the local cluster (ignored for an existing cluster).
+    """
+    distributed = require_distributed()
+    check_address(address)
+    if workers < 1:
+        raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
+    if address == LOCAL:
+        # One thread per worker: CasADi and the solvers are not ours to share between threads.
+        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                      host="127.0.0.1", dashboard_address=None) as cluster, \
+                distributed.Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = distributed.Client(address, timeout=10)
+    except (OSError, TimeoutError) as error:
+        raise ProblemError(f"--dask: cannot reach the scheduler at {address}: {error}") from None
+    with client:
+        yield client
+
+
+def completed(client, function: Callable, arguments: Sequence[tuple], keys: Sequence[int]) -> Iterator[tuple[int, object]]:
+    """Submit ``function(*arguments[i])`` for every i, and yield ``(keys[i], result)`` as each finishes.
+
+    On any exception (Ctrl-C included) the unfinished tasks are cancelled before it propagates.
+    """
+    distributed = require_distributed()
+    # pure=False: every run is submitted, even two with equal arguments.
+    futures = {client.submit(function, *args, pure=False): key for key, args in zip(keys, arguments)}
+    try:
+        for future in distributed.as_completed(futures):
+            yield futures[future], future.result()
+    except BaseException:
+        client.cancel(list(futures))
+        raise

@@ -1,8 +1,9 @@
 """Linear vs nonlinear MPC vs flatness vs classical baselines, on the ideal plant and the Khepera twin.
 
-Run with ``nmpc-khepera sweep linear_vs_nonlinear --workers 2`` and then
-``python -m nmpc_khepera.report out/sweep-linear_vs_nonlinear``; ``make demo``
-runs a reduced grid (``REDUCED``) and writes ``out/report.md``.
+Run with ``nmpc-khepera sweep linear_vs_nonlinear --workers 2 --report``
+(``--dask local`` or ``--dask ADDRESS`` for a cluster): it writes
+``out/sweep-linear_vs_nonlinear/report.md``. ``make demo`` runs a reduced grid
+(``REDUCED``) and writes ``out/report.md``.
 
 Every cell of the report comes from these runs: groups are (scenario, plant),
 labels are "controller sSEED".

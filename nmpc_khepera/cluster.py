@@ -16,12 +16,15 @@ Runs are deterministic, so the results equal the process pool's.
 from __future__ import annotations
 
 import contextlib
+import logging
 from typing import Callable, Iterator, Sequence
 
 from .errors import ProblemError
 
 #: The ``--dask`` value that starts a cluster on this machine.
 LOCAL = "local"
+#: Seconds to wait for an existing scheduler to answer.
+CONNECT_TIMEOUT_S = 10.0
 INSTALL_HINT = "pip install 'nmpc-khepera[cluster]' (or: pip install distributed)"
 
 
@@ -56,15 +59,33 @@ def dask_client(address: str, workers: int = 1) -> Iterator:
     check_address(address)
     if workers < 1:
         raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
+    # Dask logs every worker's start at INFO on its own logger; show that only with --verbose.
+    with _dask_logs_at(logging.getLogger().getEffectiveLevel()):
+        yield from _client(distributed, address, workers)
+
+
+@contextlib.contextmanager
+def _dask_logs_at(level: int) -> Iterator[None]:
+    logger = logging.getLogger("distributed")
+    previous = logger.level
+    logger.setLevel(max(level, logging.INFO))
+    try:
+        yield
+    finally:
+        logger.setLevel(previous)
+
+
+def _client(distributed, address: str, workers: int) -> Iterator:
     if address == LOCAL:
-        # One thread per worker: CasADi and the solvers are not ours to share between threads.
+        # One thread per worker: CasADi and the solvers are not ours to share between threads. The
+        # scheduler's HTTP server (it always has one) takes a free loopback port, not the shared 8787.
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      host="127.0.0.1", dashboard_address=None) as cluster, \
+                                      host="127.0.0.1", dashboard_address="127.0.0.1:0") as cluster, \
                 distributed.Client(cluster) as client:
             yield client
         return
     try:
-        client = distributed.Client(address, timeout=10)
+        client = distributed.Client(address, timeout=CONNECT_TIMEOUT_S)
     except (OSError, TimeoutError) as error:
         raise ProblemError(f"--dask: cannot reach the scheduler at {address}: {error}") from None
     with client:

@@ -146,8 +146,9 @@ def test_dask_without_the_extra_says_how_to_install(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_dask_bad_address_is_a_clear_error(tmp_path):
+def test_dask_bad_address_is_a_clear_error(tmp_path, monkeypatch):
     pytest.importorskip("distributed")
+    monkeypatch.setattr("nmpc_khepera.cluster.CONNECT_TIMEOUT_S", 1.0)
     with pytest.raises(ProblemError, match="--dask: expected 'local' or a scheduler address"):
         sweep(SMALL, tmp_path / "out", progress=False, dask="nowhere")
     with pytest.raises(ProblemError, match="--dask: cannot reach the scheduler at tcp://127.0.0.1:9"):
@@ -160,3 +161,12 @@ def test_sweep_with_report_writes_report_md(tmp_path):
     report = (tmp_path / "out" / "report.md").read_text()
     assert "## g2" in report and "| d | 1 |" in report  # labels "NAME sSEED" group by NAME
     assert (tmp_path / "out" / "report" / "rms_boxplot.png").is_file() and "](report/rms_boxplot.png)" in report
+
+
+def test_dask_local_cluster_listens_on_loopback_only():
+    pytest.importorskip("distributed")
+    from nmpc_khepera.cluster import dask_client
+
+    with dask_client("local", workers=1) as client:
+        addresses = [client.scheduler.address, *client.scheduler_info()["workers"]]
+    assert addresses and all(a.startswith("tcp://127.0.0.1:") for a in addresses)

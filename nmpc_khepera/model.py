@@ -10,6 +10,7 @@ wheel speeds ``(V_l, V_r)`` in m/s.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass
 from functools import cached_property
@@ -199,3 +200,208 @@ class UnicycleModel:
         """Wheel speeds (V_l, V_r) in m/s for arrays of v and ω; shape (N, 2)."""
         u = np.vstack([np.atleast_1d(v), np.atleast_1d(omega)]).astype(float)
         return np.asarray(self.unicycle_to_wheels(u)).T
+
+
+# --------------------------------------------------------------------------
+# The dynamic model: wheel speeds are states, driven by the motors (thesis §10.2)
+# --------------------------------------------------------------------------
+
+#: Width of the smooth dry-friction term tanh(V/ε) of the optimisation model, m/s.
+FRICTION_SMOOTHING_M_S = 0.002
+#: Number of states of the dynamic model: (x, y, θ, V_l, V_r).
+NX_DYNAMIC = 5
+
+
+@dataclass(frozen=True)
+class WheelMotor:
+    """One wheel's motor, in protocol command units u (1 unit = 8 mm/s).
+
+    A moving wheel obeys τ V̇ = k·s·(u − d·sign V) − V (s = 8 mm/s): a first-order
+    lag of gain k and time constant τ with dry (Coulomb) friction worth d units,
+    so a held command runs at k·s·(|u| − d) and |u| ≤ d lets the wheel stop.
+    From rest it starts only when |u| > b, the break-away threshold (stiction;
+    b is taken as at least d).
+
+    Parameters
+    ----------
+    gain : float
+        k, dimensionless.
+    time_constant_s : float
+        τ, s.
+    dead_zone_units : float
+        d, units.
+    breakaway_units : float
+        b, units.
+    """
+
+    gain: float = 1.0
+    time_constant_s: float = 0.03
+    dead_zone_units: float = 0.0
+    breakaway_units: float = 0.0
+
+    @property
+    def threshold_units(self) -> float:
+        """The effective break-away command max(b, d)."""
+        return max(self.breakaway_units, self.dead_zone_units)
+
+    def steady_speed(self, units: float) -> float:
+        """The speed (m/s) a held command reaches once the wheel moves (0 inside the dead zone)."""
+        magnitude = max(abs(units) - self.dead_zone_units, 0.0)
+        return float(np.sign(units) * self.gain * SPEED_UNIT_M_S * magnitude)
+
+    def command_for(self, speed: float) -> float:
+        """The command (units, not rounded) that holds ``speed`` once moving: the inverse of :meth:`steady_speed`."""
+        if speed == 0:
+            return 0.0
+        return float(np.sign(speed) * (abs(speed) / (self.gain * SPEED_UNIT_M_S) + self.dead_zone_units))
+
+
+@dataclass(frozen=True)
+class Motors:
+    """Both wheels' motors; JSON files of this are what ``nmpc-khepera identify`` writes."""
+
+    left: WheelMotor = WheelMotor()
+    right: WheelMotor = WheelMotor(gain=0.98)
+
+    def __post_init__(self) -> None:
+        from .errors import ProblemError
+
+        for side in ("left", "right"):
+            motor = getattr(self, side)
+            checks = (("gain", 0 < motor.gain <= 2, "in (0, 2]"),
+                      ("time_constant_s", 0 < motor.time_constant_s <= 10, "in (0, 10] s"),
+                      ("dead_zone_units", 0 <= motor.dead_zone_units <= MAX_WHEEL_UNITS, f"in [0, {MAX_WHEEL_UNITS}]"),
+                      ("breakaway_units", 0 <= motor.breakaway_units <= MAX_WHEEL_UNITS, f"in [0, {MAX_WHEEL_UNITS}]"))
+            for name, valid, allowed in checks:
+                value = getattr(motor, name)
+                if not (np.isfinite(value) and valid):
+                    raise ProblemError(f"motors.{side}.{name}: must be {allowed}, got {value}")
+
+    def as_dict(self) -> dict:
+        """Plain nested dict (the parameter file's content)."""
+        return {side: dataclasses.asdict(getattr(self, side)) for side in ("left", "right")}
+
+    def save(self, path) -> None:
+        """Write the parameter file (JSON)."""
+        import json
+        from pathlib import Path
+
+        Path(path).write_text(json.dumps(self.as_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path) -> "Motors":
+        """Read a parameter file; a ProblemError names the file and what is wrong with it."""
+        import json
+        from pathlib import Path
+
+        from .errors import ProblemError
+
+        try:
+            data = json.loads(Path(path).read_text())
+            return cls(**{side: WheelMotor(**{k: float(v) for k, v in data[side].items()})
+                          for side in ("left", "right")})
+        except OSError as error:
+            raise ProblemError(f"motors file {path}: cannot read it ({error.strerror})") from None
+        except (ValueError, KeyError, TypeError) as error:
+            raise ProblemError(f"motors file {path}: expected {{'left': {{gain, time_constant_s, "
+                               f"dead_zone_units, breakaway_units}}, 'right': {{…}}}} ({error})") from None
+
+
+def wheel_step(motor: WheelMotor, speed: ca.SX, units: ca.SX, h: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """The exact speed and travel of one wheel after ``h`` s with ``units`` held: the twin's ground truth.
+
+    Within the step the friction's sign is that of the motion (or, from rest, of
+    the command), so the lag is solved exactly. A wheel at rest with
+    |u| ≤ max(b, d) stays there; one that would pass through zero stops there
+    (it may break away the other way on the next step).
+
+    Returns
+    -------
+    (V⁺, distance) : speed in m/s and wheel travel in m over the step.
+    """
+    s = SPEED_UNIT_M_S
+    tau = motor.time_constant_s
+    at_rest = ca.fabs(speed) < 1e-9
+    direction = ca.if_else(at_rest, ca.sign(units), ca.sign(speed))
+    target = motor.gain * s * (units - motor.dead_zone_units * direction)
+    decay = ca.exp(-h / tau)
+    moved = target + (speed - target) * decay
+    travel = target * h + (speed - target) * tau * (1 - decay)
+    held = ca.logic_and(at_rest, ca.fabs(units) <= motor.threshold_units)
+    crossed = moved * direction < 0
+    # Time to standstill t* solves V(t*) = 0; the travel until then is target·t* + τ·V.
+    ratio = ca.if_else(crossed, (speed - target) / (-target), 1.0)
+    travel_to_stop = target * tau * ca.log(ca.fmax(ratio, 1.0)) + tau * speed
+    speed_next = ca.if_else(ca.logic_or(held, crossed), 0.0, moved)
+    distance = ca.if_else(held, 0.0, ca.if_else(crossed, travel_to_stop, travel))
+    return speed_next, distance
+
+
+def wheel_rhs(motor: WheelMotor, speed: ca.SX, units: ca.SX) -> ca.SX:
+    """V̇ of the optimisation model: the lag with the smooth dry friction k·s·d·tanh(V/ε), no stiction."""
+    s = SPEED_UNIT_M_S
+    drive = motor.gain * s * (units - motor.dead_zone_units * ca.tanh(speed / FRICTION_SMOOTHING_M_S))
+    return (drive - speed) / motor.time_constant_s
+
+
+@dataclass(frozen=True)
+class DynamicModel:
+    """The unicycle with motor dynamics: state (x, y, θ, V_l, V_r), input the wheel commands (u_l, u_r) in units.
+
+    ``truth_step`` is the twin's exact hybrid step (lag, dry friction, stiction);
+    ``rhs`` is the smooth model the NMPC optimises over.
+    """
+
+    motors: Motors = Motors()
+    axle_length: float = AXLE_LENGTH_M
+
+    @cached_property
+    def _symbols(self):
+        return ca.SX.sym("z", NX_DYNAMIC), ca.SX.sym("u", NU), ca.SX.sym("h")
+
+    def _pose_rates(self, z: ca.SX) -> ca.SX:
+        v = (z[3] + z[4]) / 2
+        omega = (z[4] - z[3]) / self.axle_length
+        return continuous_rhs(z[:NX], ca.vertcat(v, omega))
+
+    @cached_property
+    def rhs(self) -> ca.Function:
+        """``rhs(z, u) -> ż`` of the smooth model."""
+        z, u, _ = self._symbols
+        wheels = ca.vertcat(wheel_rhs(self.motors.left, z[3], u[0]), wheel_rhs(self.motors.right, z[4], u[1]))
+        return ca.Function("dynamic_rhs", [z, u], [ca.vertcat(self._pose_rates(z), wheels)], ["z", "u"], ["zdot"])
+
+    @cached_property
+    def wheel_steps(self) -> ca.Function:
+        """``wheel_steps(V, u, h) -> (V⁺, travel)``: both wheels' exact hybrid step."""
+        wheels, u, h = ca.SX.sym("V", 2), ca.SX.sym("u", NU), ca.SX.sym("h")
+        left = wheel_step(self.motors.left, wheels[0], u[0], h)
+        right = wheel_step(self.motors.right, wheels[1], u[1], h)
+        return ca.Function("wheel_steps", [wheels, u, h], [ca.vertcat(left[0], right[0]), ca.vertcat(left[1], right[1])],
+                           ["V", "u", "h"], ["V_next", "travel"])
+
+    @cached_property
+    def truth_step(self) -> ca.Function:
+        """``truth_step(z, u, h) -> (z⁺, travel)``: the wheels' exact step, then the arc of their mean speeds.
+
+        ``travel`` is each wheel's distance (m) over the step, what the encoders count.
+        """
+        z, u, h = self._symbols
+        wheels, travel = self.wheel_steps(z[3:], u, h)
+        v = (travel[0] + travel[1]) / (2 * h)
+        omega = (travel[1] - travel[0]) / (self.axle_length * h)
+        pose = arcs_step(z[:NX], ca.vertcat(v, omega), h)
+        return ca.Function("dynamic_truth_step", [z, u, h], [ca.vertcat(pose, wheels), travel],
+                           ["z", "u", "h"], ["z_next", "travel"])
+
+    def rk4(self, z: ca.SX, u: ca.SX, h: float, substeps: int = 1) -> ca.SX:
+        """Classical RK4 of the smooth model over ``h`` (for the OCP)."""
+        f = self.rhs
+        step = h / substeps
+        for _ in range(substeps):
+            k1 = f(z, u)
+            k2 = f(z + step / 2 * k1, u)
+            k3 = f(z + step / 2 * k2, u)
+            k4 = f(z + step * k3, u)
+            z = z + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return z

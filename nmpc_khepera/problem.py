@@ -20,7 +20,7 @@ from typing import Any, Iterable, Mapping
 
 from .catalog import Catalog
 from .errors import ProblemError, UnknownNameError
-from .model import AXLE_LENGTH_M, MAX_WHEEL_SPEED_M_S
+from .model import AXLE_LENGTH_M, MAX_WHEEL_SPEED_M_S, Motors
 from .references import Reference, make_reference
 
 Vector = tuple[float, ...]
@@ -119,6 +119,8 @@ class ModelSettings:
     """Physical model parameters."""
 
     axle_length: float = AXLE_LENGTH_M
+    #: What the controllers believe of the motors (``nmpc-dyn``); ``model.motors=FILE`` loads a parameter file.
+    motors: Motors = Motors()
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.axle_length) and self.axle_length > 0):
@@ -141,30 +143,29 @@ class Mismatch:
 
 @dataclass(frozen=True)
 class TwinSettings:
-    """Physics and sensing of the Khepera twin (``plant/khepera.py``); SI units, wheel commands in protocol units."""
+    """Physics and sensing of the Khepera twin (``plant/khepera.py``); SI units, wheel commands in protocol units.
 
-    motor_lag_s: float = 0.03
-    dead_zone_units: float = 1.0
-    gain_left: float = 1.0
-    gain_right: float = 0.98
+    ``motors`` is the twin's ground truth (``twin.motors.left.gain=0.9``, or a
+    whole file written by ``nmpc-khepera identify``: ``twin.motors=motors.json``).
+    """
+
+    motors: Motors = Motors()
     dithering: bool = False
     command_time_s: float = 0.001
     substep_s: float = 0.002
+    encoder_sigma_pulses: float = 0.0
     camera_sigma_m: float = 0.001
     camera_sigma_rad: float = 0.02
     camera_latency_s: float = 0.0
     camera_drop_rate: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("motor_lag_s", "command_time_s", "substep_s"):
+        for name in ("command_time_s", "substep_s"):
             if not getattr(self, name) > 0:
                 raise ProblemError(f"twin.{name}: must be > 0, got {getattr(self, name)}")
-        for name in ("dead_zone_units", "camera_sigma_m", "camera_sigma_rad", "camera_latency_s"):
+        for name in ("encoder_sigma_pulses", "camera_sigma_m", "camera_sigma_rad", "camera_latency_s"):
             if not getattr(self, name) >= 0:
                 raise ProblemError(f"twin.{name}: must be ≥ 0, got {getattr(self, name)}")
-        for name in ("gain_left", "gain_right"):
-            if not 0 < getattr(self, name) <= 2:
-                raise ProblemError(f"twin.{name}: must be in (0, 2], got {getattr(self, name)}")
         if not 0 <= self.camera_drop_rate < 1:
             raise ProblemError(f"twin.camera_drop_rate: must be in [0, 1), got {self.camera_drop_rate}")
 
@@ -376,11 +377,13 @@ def _apply_tree(obj: Any, tree: Mapping[str, Any], prefix: str) -> Any:
         if name not in hints:
             valid = ", ".join(_settable_keys(obj, prefix))
             raise UnknownNameError(f"--set: unknown key {key!r}; valid: {valid}")
+        current = getattr(obj, name)
         if isinstance(sub, dict):
-            current = getattr(obj, name)
             if not dataclasses.is_dataclass(current):
                 raise UnknownNameError(f"--set: {key!r} has no sub-keys")
             changes[name] = _apply_tree(current, sub, f"{key}.")
+        elif isinstance(current, Motors):
+            changes[name] = Motors.load(sub)  # a whole parameter file
         else:
             changes[name] = _coerce(key, hints[name], sub)
     return dataclasses.replace(obj, **changes)
@@ -431,6 +434,17 @@ def apply_overrides(problem: Problem, assignments: Iterable[str]) -> Problem:
     return dataclasses.replace(updated, **extra) if extra else updated
 
 
+def _describe_dataclass(value: Any, prefix: str, fmt) -> list[tuple[str, str]]:
+    rows = []
+    for sub in dataclasses.fields(value):
+        item = getattr(value, sub.name)
+        if dataclasses.is_dataclass(item):
+            rows += _describe_dataclass(item, f"{prefix}{sub.name}.", fmt)
+        else:
+            rows.append((f"{prefix}{sub.name}", fmt(item)))
+    return rows
+
+
 def describe(problem: Problem) -> list[tuple[str, str]]:
     """Every settable key of the problem with its current value, for ``problems --show``."""
 
@@ -450,7 +464,7 @@ def describe(problem: Problem) -> list[tuple[str, str]]:
         if f.name in ("name", "description", "reference", "tuning"):
             continue
         if dataclasses.is_dataclass(value):
-            rows += [(f"{f.name}.{sub.name}", fmt(getattr(value, sub.name))) for sub in dataclasses.fields(value)]
+            rows += _describe_dataclass(value, f"{f.name}.", fmt)
         elif isinstance(value, dict):
             rows += [(f"{f.name}.{k}", fmt(v)) for k, v in value.items()]
         else:

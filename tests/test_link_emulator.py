@@ -4,11 +4,11 @@ import pytest
 
 from nmpc_khepera.hardware.emulator import Faults, KheperaEmulator
 from nmpc_khepera.hardware.link import LinkError, SerialLink
-from nmpc_khepera.model import SPEED_UNIT_M_S
+from nmpc_khepera.model import SPEED_UNIT_M_S, Motors, WheelMotor
 from nmpc_khepera.plant import KheperaTwin
 from nmpc_khepera.problem import TwinSettings
 
-EXACT = TwinSettings(motor_lag_s=1e-4, dead_zone_units=0.0, gain_right=1.0)
+EXACT = TwinSettings(motors=Motors(WheelMotor(time_constant_s=1e-4), WheelMotor(time_constant_s=1e-4)))
 
 
 def test_driver_talks_to_the_emulator_through_pyserial():

@@ -1,3 +1,4 @@
+import casadi as ca
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -141,3 +142,77 @@ def test_wrap_angle_range():
     np.testing.assert_allclose(np.cos(wrapped), np.cos(angles), atol=1e-12)
     np.testing.assert_allclose(np.sin(wrapped), np.sin(angles), atol=1e-12)
     assert wrapped[1] == np.pi and wrapped[3] == np.pi
+
+
+# ---- the dynamic model ------------------------------------------------------------------------------------------
+
+from nmpc_khepera.model import SPEED_UNIT_M_S, DynamicModel, Motors, WheelMotor  # noqa: E402
+
+STICKY = Motors(WheelMotor(1.0, 0.05, 2.0, 3.0), WheelMotor(0.9, 0.03, 1.0, 1.5))
+
+
+def _fine(model, wheels, units, duration, n=20000):
+    """Reference: many tiny exact steps, summing the travel."""
+    travel = np.zeros(2)
+    for _ in range(n):
+        wheels, step = (np.asarray(a, float).ravel() for a in model.wheel_steps(wheels, units, duration / n))
+        travel += step
+    return wheels, travel
+
+
+@pytest.mark.parametrize("start, units", [((0.1, -0.05), (-2.5, 1.2)), ((0.0, 0.0), (5.0, -7.0)),
+                                          ((0.02, 0.03), (30.0, 1.4)), ((0.0, 0.0), (2.9, 1.4))])
+def test_wheel_step_is_exact_over_a_long_step(start, units):
+    model = DynamicModel(STICKY)
+    coarse_speed, coarse_travel = (np.asarray(a, float).ravel() for a in model.wheel_steps(start, units, 0.2))
+    fine_speed, fine_travel = _fine(model, np.array(start), units, 0.2)
+    assert coarse_speed == pytest.approx(fine_speed, abs=1e-12)
+    assert coarse_travel == pytest.approx(fine_travel, abs=1e-9)
+
+
+def test_wheel_step_matches_the_lag_solution_and_stiction():
+    model = DynamicModel(STICKY)
+    speed, travel = (np.asarray(a, float).ravel() for a in model.wheel_steps((0.0, 0.0), (2.9, 1.4), 0.5))
+    assert speed[0] == 0 and travel[0] == 0  # 2.9 < break-away 3: stuck
+    assert speed[1] == 0  # 1.4 < 1.5 on the right
+    speed, travel = (np.asarray(a, float).ravel() for a in model.wheel_steps((0.0, 0.0), (10.0, -10.0), 0.05))
+    # From rest: V(t) = k s (u − d)(1 − e^{−t/τ}), its integral in closed form.
+    for k, tau, d, u, side in ((1.0, 0.05, 2.0, 10.0, 0), (0.9, 0.03, 1.0, -10.0, 1)):
+        target = k * SPEED_UNIT_M_S * (u - d * np.sign(u))
+        assert speed[side] == pytest.approx(target * (1 - np.exp(-0.05 / tau)), rel=1e-12)
+        assert travel[side] == pytest.approx(target * (0.05 - tau * (1 - np.exp(-0.05 / tau))), rel=1e-12)
+
+
+def test_steady_speed_and_command_for_are_inverse():
+    motor = STICKY.left
+    for speed in (-0.3, -0.01, 0.004, 0.2):
+        assert motor.steady_speed(motor.command_for(speed)) == pytest.approx(speed, rel=1e-12)
+    assert motor.steady_speed(1.5) == 0.0 and motor.command_for(0.0) == 0.0
+
+
+def test_smooth_model_agrees_with_the_exact_one_while_moving():
+    model = DynamicModel(STICKY)
+    z = np.array([0.0, 0.0, 0.3, 0.05, 0.04])
+    u = np.array([12.0, 9.0])
+    exact = z.copy()
+    for _ in range(100):  # 0.2 s in 2 ms steps
+        exact = np.asarray(model.truth_step(exact, u, 0.002)[0], float).ravel()
+    z_sym, u_sym = ca.SX.sym("z", 5), ca.SX.sym("u", 2)
+    smooth = ca.Function("f", [z_sym, u_sym], [model.rk4(z_sym, u_sym, 0.2, 100)])
+    approx = np.asarray(smooth(z, u), float).ravel()
+    assert approx[3:] == pytest.approx(exact[3:], abs=2e-5)  # tanh(V/ε) = sign V once |V| ≫ ε
+    assert approx[:3] == pytest.approx(exact[:3], abs=1e-5)
+
+
+def test_motors_file_round_trip_and_errors(tmp_path):
+    from nmpc_khepera.errors import ProblemError
+
+    STICKY.save(tmp_path / "m.json")
+    assert Motors.load(tmp_path / "m.json") == STICKY
+    (tmp_path / "bad.json").write_text('{"left": {"gain": 1}}')
+    with pytest.raises(ProblemError, match="motors file .*bad.json: expected"):
+        Motors.load(tmp_path / "bad.json")
+    with pytest.raises(ProblemError, match="motors file .*none.json: cannot read it"):
+        Motors.load(tmp_path / "none.json")
+    with pytest.raises(ProblemError, match=r"motors.right.time_constant_s: must be in \(0, 10\] s"):
+        Motors(right=WheelMotor(time_constant_s=0.0))

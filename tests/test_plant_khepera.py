@@ -5,12 +5,12 @@ from nmpc_khepera.command import Command
 from nmpc_khepera.controllers import configure
 from nmpc_khepera.errors import ProblemError
 from nmpc_khepera.loop import run
-from nmpc_khepera.model import ENCODER_PULSE_M, SPEED_UNIT_M_S
+from nmpc_khepera.model import ENCODER_PULSE_M, SPEED_UNIT_M_S, Motors, WheelMotor
 from nmpc_khepera.plant import KheperaTwin, make_plant
 from nmpc_khepera.problem import TwinSettings, apply_overrides, load_problem
 
-EXACT = TwinSettings(motor_lag_s=1e-6, dead_zone_units=0.0, gain_left=1.0, gain_right=1.0, camera_sigma_m=0.0,
-                     camera_sigma_rad=0.0)
+IDEAL_MOTOR = WheelMotor(gain=1.0, time_constant_s=1e-6)
+EXACT = TwinSettings(motors=Motors(IDEAL_MOTOR, IDEAL_MOTOR), camera_sigma_m=0.0, camera_sigma_rad=0.0)
 
 
 def test_commands_are_quantised_to_integer_units():
@@ -29,14 +29,19 @@ def test_dithering_realises_the_fraction():
 
 
 def test_lag_dead_zone_gains_and_encoders():
-    twin = KheperaTwin(TwinSettings(motor_lag_s=0.05, dead_zone_units=1.5, gain_left=1.0, gain_right=0.9))
+    motors = Motors(WheelMotor(1.0, 0.05, 1.5, 2.5), WheelMotor(0.9, 0.05, 1.5, 2.5))
+    twin = KheperaTwin(TwinSettings(motors=motors))
     twin.reset((0.0, 0.0, 0.0))
-    twin.run_units(1, 1, 1.0)  # below the dead zone: the wheels do not turn
-    assert np.allclose(twin.state, 0.0) and np.allclose(twin.wheels, 0.0)
-    twin.run_units(10, 10, 0.05)  # one time constant: 63 % of the target
-    assert twin.wheels[0] == pytest.approx(10 * SPEED_UNIT_M_S * (1 - np.exp(-1)), rel=0.02)
+    twin.run_units(2, 2, 1.0)  # below the break-away threshold: the wheels do not turn
+    assert np.allclose(twin.state, 0.0) and np.allclose(twin.wheels, 0.0) and np.allclose(twin.encoders, 0.0)
+    twin.run_units(10, 10, 0.05)  # one time constant: 63 % of the target k·(10 − 1.5) units
+    assert twin.wheels[0] == pytest.approx(8.5 * SPEED_UNIT_M_S * (1 - np.exp(-1)), rel=1e-9)
+    twin.run_units(2, 2, 1.0)  # moving, a command above the dead zone keeps it moving at 0.5 units
+    assert twin.wheels[0] == pytest.approx(0.5 * SPEED_UNIT_M_S, rel=1e-6)
+    twin.run_units(1, 1, 1.0)  # inside the dead zone it stops, and stays stopped
+    assert np.allclose(twin.wheels, 0.0)
     twin.run_units(10, 10, 1.0)
-    assert twin.wheels[1] == pytest.approx(0.9 * twin.wheels[0], rel=1e-3)  # right-wheel gain
+    assert twin.wheels[1] == pytest.approx(0.9 * twin.wheels[0], rel=1e-6)  # right-wheel gain
     assert twin.state[2] < 0  # the weaker right wheel turns it clockwise
     travel = twin.encoders * ENCODER_PULSE_M
     assert travel[0] > travel[1] > 0
@@ -59,11 +64,26 @@ def test_camera_noise_latency_and_drops_are_seeded():
 
 
 def test_settings_are_validated_and_settable():
-    problem = apply_overrides(load_problem("sine"), ["plant=khepera", "twin.dithering=true", "twin.motor_lag_s=0.02"])
+    problem = apply_overrides(load_problem("sine"), ["plant=khepera", "twin.dithering=true",
+                                                     "twin.motors.right.time_constant_s=0.02"])
     assert isinstance(make_plant(problem, seed=1), KheperaTwin)
-    assert problem.twin.dithering and problem.twin.motor_lag_s == 0.02
+    assert problem.twin.dithering and problem.twin.motors.right.time_constant_s == 0.02
+    assert problem.twin.motors.left == WheelMotor()  # the other fields keep their defaults
     with pytest.raises(ProblemError, match="twin.camera_drop_rate"):
         apply_overrides(load_problem("sine"), ["twin.camera_drop_rate=1.5"])
+    with pytest.raises(ProblemError, match=r"motors.left.gain: must be in \(0, 2\]"):
+        apply_overrides(load_problem("sine"), ["twin.motors.left.gain=3"])
+
+
+def test_encoders_are_whole_pulses_with_seeded_noise():
+    settings = TwinSettings(motors=EXACT.motors, encoder_sigma_pulses=2.0)
+    twin = KheperaTwin(settings, seed=1)
+    twin.reset((0.0, 0.0, 0.0))
+    twin.run_units(10, -10, 1.0)  # 80 mm of travel = 1000 pulses each way
+    readings = np.array([twin.read_encoders() for _ in range(400)])
+    assert readings.dtype.kind == "i"
+    assert np.mean(readings[:, 0]) == pytest.approx(1000 - 0.5, abs=0.3)  # floor: half a pulse low on average
+    assert np.std(readings[:, 1]) == pytest.approx(2.0, rel=0.15)
 
 
 def test_closed_loop_on_the_twin_goes_through_the_ekf():

@@ -122,7 +122,7 @@ class KheperaEmulator:
                 twin.encoders[:] = values
                 return encode_reply(letter)
             if letter is Letter.READ_POSITION:
-                return encode_reply(letter, *(int(np.floor(e)) for e in twin.encoders))
+                return encode_reply(letter, *twin.read_encoders())
             if letter is Letter.VERSION:
                 return encode_reply(letter, *self.version)
             if letter is Letter.LED:

@@ -2,10 +2,11 @@
 
 * Wheel commands are integers of 8 mm/s, |u| ≤ 127 (optionally dithered
   between neighbours within the sample, see :mod:`nmpc_khepera.hardware.dithering`).
-* First-order motor lag, and a dry-friction dead zone: commands below
-  ``dead_zone_units`` do not turn the wheel.
-* A per-wheel gain mismatch.
-* Encoder counts, 0.08 mm of wheel travel per pulse.
+* The wheels follow the dynamic model of :mod:`nmpc_khepera.model`
+  (:class:`~nmpc_khepera.model.DynamicModel`, its exact hybrid step): per
+  wheel a gain, a first-order lag, dry friction (a dead zone) and stiction (a
+  break-away threshold), ``twin.motors``.
+* Encoder counts, 0.08 mm of wheel travel per pulse, read with optional noise.
 * A camera noise model: Gaussian noise on (x, y, θ), latency and dropped frames.
 
 The defaults are deliberately mild, documented guesses for a Khepera I on a
@@ -21,7 +22,7 @@ import numpy as np
 from ..command import Command
 from ..fastcall import FastFunction
 from ..hardware.dithering import plan
-from ..model import AXLE_LENGTH_M, ENCODER_PULSE_M, SPEED_UNIT_M_S, Discretisation, UnicycleModel, wrap_angle
+from ..model import AXLE_LENGTH_M, ENCODER_PULSE_M, SPEED_UNIT_M_S, DynamicModel, UnicycleModel, wrap_angle
 from ..problem import TwinSettings
 
 
@@ -32,7 +33,7 @@ class KheperaTwin:
                  seed: int | None = 0) -> None:
         self.settings = settings or TwinSettings()
         self.model = UnicycleModel(axle_length)
-        self._step = FastFunction(self.model.step(Discretisation.ARCS))
+        self._step = FastFunction(DynamicModel(self.settings.motors, axle_length).truth_step)
         self._rng = np.random.default_rng(seed)
         self.reset((0.0, 0.0, 0.0))
 
@@ -58,23 +59,26 @@ class KheperaTwin:
         """Hold integer wheel commands for ``duration`` seconds (what the serial link does)."""
         s = self.settings
         self.commanded = (int(left), int(right))
-        target = np.array([left * s.gain_left, right * s.gain_right]) * SPEED_UNIT_M_S
-        target[np.abs([left, right]) < s.dead_zone_units] = 0.0
         steps = max(int(math.ceil(duration / s.substep_s - 1e-9)), 1)
         h = duration / steps
-        blend = 1.0 - math.exp(-h / s.motor_lag_s)
+        z = np.concatenate([self.state, self.wheels])
+        units = (float(left), float(right))
         for _ in range(steps):
-            self.wheels = self.wheels + (target - self.wheels) * blend
-            v = (self.wheels[0] + self.wheels[1]) / 2
-            omega = (self.wheels[1] - self.wheels[0]) / self.model.axle_length
-            self.state = self._step(self.state, (v, omega), h)[0].copy()
-            self.encoders += self.wheels * h / ENCODER_PULSE_M
+            z, travel = self._step(z, units, h)
+            self.state, self.wheels = z[:3].copy(), z[3:].copy()
+            self.encoders += travel / ENCODER_PULSE_M
             self.time += h
             self._history.append((self.time, self.state.copy()))
         # Keep one latency's worth of history (and a margin) for the camera.
         horizon = self.time - s.camera_latency_s - 1.0
         while len(self._history) > 2 and self._history[1][0] < horizon:
             self._history.pop(0)
+
+    def read_encoders(self) -> tuple[int, int]:
+        """The encoder counts as the robot reports them: whole pulses, plus ``twin.encoder_sigma_pulses`` of noise."""
+        noise = self._rng.normal(0.0, self.settings.encoder_sigma_pulses, 2) if self.settings.encoder_sigma_pulses else 0
+        left, right = np.floor(self.encoders + noise)
+        return int(left), int(right)
 
     def measure(self) -> np.ndarray | None:
         """A camera measurement of the pose ``camera_latency_s`` ago, or None for a dropped frame."""

@@ -29,7 +29,7 @@ from .errors import NmpcKheperaError, ProblemError  # noqa: E402
 from .loop import run  # noqa: E402
 from .output import atomic_directory, check_output, markdown_table, run_metrics, write_run  # noqa: E402
 from .plotting import plot_all  # noqa: E402
-from .problem import PlantKind, Problem, describe, list_problems, load_problem, parse_vector  # noqa: E402
+from .problem import PlantKind, Problem, apply_overrides, describe, list_problems, load_problem, parse_vector  # noqa: E402
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -141,7 +141,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     runner = commands.add_parser("run", help="the real-time loop on a Khepera (serial port) or the emulator")
     _add_problem_options(runner)
-    runner.add_argument("--controller", required=True, metavar="NAME", help=f"one of: {', '.join(CONTROLLERS)}")
+    runner.add_argument("--controller", metavar="NAME", help=f"one of: {', '.join(CONTROLLERS)} (not with --excite)")
+    runner.add_argument("--excite", choices=["steps", "chirp"],
+                        help="open-loop motor excitation instead of a controller (spins in place); writes "
+                             "excitation.csv for nmpc-khepera identify")
+    runner.add_argument("--excite-seconds", type=float, default=20.0, metavar="S",
+                        help="length of the excitation (chirp; steps take at least 19.4 s), default 20")
     target = runner.add_mutually_exclusive_group(required=True)
     target.add_argument("--port", metavar="DEVICE", help="serial device of the robot, e.g. /dev/ttyUSB0")
     target.add_argument("--emulate", action="store_true", help="drive the emulated Khepera on a pseudo-terminal")
@@ -152,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
     runner.add_argument("--ts", type=float, help="sample time, s (default: the problem's dt)")
     runner.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
     runner.add_argument("--dithering", action="store_true", help="two-rate commands within each sample")
+
+    identify = commands.add_parser("identify", help="fit each wheel's motor (gain, lag, dead zone, break-away) "
+                                                    "to an excitation log")
+    identify.add_argument("log", metavar="LOG.csv", type=Path, help="a log of run --excite")
+    identify.add_argument("--out", metavar="DIR", type=Path,
+                          help="output directory for motors.json, fit.png, fit.md (default out/identify-LOG)")
 
     emulate = commands.add_parser("emulate", help="serve an emulated Khepera on a pseudo-terminal until Ctrl-C")
     emulate.add_argument("--seconds", type=float, default=None, help="stop after this long (default: never)")
@@ -359,6 +370,66 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_excite(args: argparse.Namespace) -> int:
+    from .hardware.emulator import KheperaEmulator
+    from .hardware.excitation import excite_link, make_schedule
+    from .hardware.link import LinkError, SerialLink
+    from .plant.khepera import KheperaTwin
+
+    if args.controller is not None:
+        raise ProblemError("--excite: drives the motors open loop; leave out --controller")
+    problem = apply_overrides(load_problem(args.problem, args.problem_dirs), args.overrides)
+    if not 1.0 <= args.excite_seconds <= 600.0:
+        raise ProblemError(f"--excite-seconds: must be in [1, 600] s, got {args.excite_seconds}")
+    schedule = make_schedule(args.excite, args.ts if args.ts is not None else 0.01, args.excite_seconds)
+    out = args.out or Path("out") / f"excite-{args.excite}"
+    check_output(out)
+    emulator = KheperaEmulator(KheperaTwin(problem.twin, problem.model.axle_length, args.seed), seed=args.seed) \
+        if args.emulate else None
+    try:
+        if emulator is not None:
+            emulator.start()
+            print(f"emulated Khepera on {emulator.port}", file=sys.stderr)
+        link = SerialLink(emulator.port if emulator else args.port, args.baud)
+        try:
+            print(f"excitation {args.excite}: {schedule.duration_s:.1f} s, spinning in place", file=sys.stderr)
+            log = excite_link(link, schedule)
+        except LinkError as exc:
+            print(f"{PROG}: error: {exc}; the excitation stopped and the robot with it", file=sys.stderr)
+            return 1
+        finally:
+            link.close()
+    finally:
+        if emulator is not None:
+            emulator.close()
+    with atomic_directory(out) as scratch:
+        log.write_csv(scratch / "excitation.csv")
+    print(f"identify with: nmpc-khepera identify {out / 'excitation.csv'}")
+    print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from .hardware.excitation import ExcitationLog
+    from .identification import identify, plot_fit
+
+    log = ExcitationLog.read_csv(args.log)
+    # Logs of run --excite are all called excitation.csv: name the result after their folder.
+    name = args.log.parent.name if args.log.stem == "excitation" and args.log.parent.name else args.log.stem
+    out = args.out or Path("out") / f"identify-{name}"
+    check_output(out)
+    result = identify(log)
+    with atomic_directory(out) as scratch:
+        result.motors.save(scratch / "motors.json")
+        plot_fit(log, result, scratch / "fit.png")
+        (scratch / "fit.md").write_text(f"# Motors identified from {args.log}\n\n95 % intervals in brackets.\n\n"
+                                        + result.table())
+    print(result.table())
+    print(f"load with: --set twin.motors={out / 'motors.json'} (the twin) or --set model.motors=... (nmpc-dyn)")
+    print(f"wrote {out}/", file=sys.stderr)
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from .estimation.calibration import Calibration
     from .hardware.emulator import KheperaEmulator
@@ -366,6 +437,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .hardware.realtime import CaptureSource, SyntheticSource, run_realtime, write_log
     from .plant.khepera import KheperaTwin
 
+    if args.excite is not None:
+        return _cmd_excite(args)
+    if args.controller is None:
+        raise ProblemError("--controller: required (or --excite steps|chirp for a motor excitation)")
     if args.ts is not None:
         args.overrides = [*args.overrides, f"dt={args.ts!r}"]
     problem = _build_problem(args, args.controller)
@@ -441,6 +516,7 @@ _COMMANDS = {
     "vision-demo": _cmd_vision_demo,
     "calibrate": _cmd_calibrate,
     "run": _cmd_run,
+    "identify": _cmd_identify,
     "emulate": _cmd_emulate,
     "demo": _cmd_demo,
 }

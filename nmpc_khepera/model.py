@@ -307,8 +307,11 @@ class Motors:
                                f"dead_zone_units, breakaway_units}}, 'right': {{…}}}} ({error})") from None
 
 
-def wheel_step(motor: WheelMotor, speed: ca.SX, units: ca.SX, h: ca.SX) -> tuple[ca.SX, ca.SX]:
+def wheel_step(gain, time_constant, dead_zone, threshold, speed, units, h) -> tuple[ca.SX, ca.SX]:
     """The exact speed and travel of one wheel after ``h`` s with ``units`` held: the twin's ground truth.
+
+    The motor's parameters (k, τ, d and max(b, d) of :class:`WheelMotor`) are
+    numbers or symbols, so identification can differentiate with respect to them.
 
     Within the step the friction's sign is that of the motion (or, from rest, of
     the command), so the lag is solved exactly. A wheel at rest with
@@ -320,14 +323,14 @@ def wheel_step(motor: WheelMotor, speed: ca.SX, units: ca.SX, h: ca.SX) -> tuple
     (V⁺, distance) : speed in m/s and wheel travel in m over the step.
     """
     s = SPEED_UNIT_M_S
-    tau = motor.time_constant_s
+    tau = time_constant
     at_rest = ca.fabs(speed) < 1e-9
     direction = ca.if_else(at_rest, ca.sign(units), ca.sign(speed))
-    target = motor.gain * s * (units - motor.dead_zone_units * direction)
+    target = gain * s * (units - dead_zone * direction)
     decay = ca.exp(-h / tau)
     moved = target + (speed - target) * decay
     travel = target * h + (speed - target) * tau * (1 - decay)
-    held = ca.logic_and(at_rest, ca.fabs(units) <= motor.threshold_units)
+    held = ca.logic_and(at_rest, ca.fabs(units) <= threshold)
     crossed = moved * direction < 0
     # Time to standstill t* solves V(t*) = 0; the travel until then is target·t* + τ·V.
     ratio = ca.if_else(crossed, (speed - target) / (-target), 1.0)
@@ -335,6 +338,10 @@ def wheel_step(motor: WheelMotor, speed: ca.SX, units: ca.SX, h: ca.SX) -> tuple
     speed_next = ca.if_else(ca.logic_or(held, crossed), 0.0, moved)
     distance = ca.if_else(held, 0.0, ca.if_else(crossed, travel_to_stop, travel))
     return speed_next, distance
+
+
+def _parameters(motor: WheelMotor) -> tuple[float, float, float, float]:
+    return motor.gain, motor.time_constant_s, motor.dead_zone_units, motor.threshold_units
 
 
 def wheel_rhs(motor: WheelMotor, speed: ca.SX, units: ca.SX) -> ca.SX:
@@ -375,8 +382,8 @@ class DynamicModel:
     def wheel_steps(self) -> ca.Function:
         """``wheel_steps(V, u, h) -> (V⁺, travel)``: both wheels' exact hybrid step."""
         wheels, u, h = ca.SX.sym("V", 2), ca.SX.sym("u", NU), ca.SX.sym("h")
-        left = wheel_step(self.motors.left, wheels[0], u[0], h)
-        right = wheel_step(self.motors.right, wheels[1], u[1], h)
+        left = wheel_step(*_parameters(self.motors.left), wheels[0], u[0], h)
+        right = wheel_step(*_parameters(self.motors.right), wheels[1], u[1], h)
         return ca.Function("wheel_steps", [wheels, u, h], [ca.vertcat(left[0], right[0]), ca.vertcat(left[1], right[1])],
                            ["V", "u", "h"], ["V_next", "travel"])
 

@@ -191,3 +191,35 @@ def test_vision_demo_and_calibrate_commands(capsys, in_tmp):
     assert np.hypot(*(calibration.to_floor(probe)[0] - [0.3, 0.2])) < 1e-3
     code, _, err = invoke(capsys, "calibrate", "--image", "nope.png", "--points", "points.json", "--out", "c.json")
     assert code == 2 and "--image" in err
+
+
+def test_excite_on_the_emulator_then_identify(capsys, in_tmp):
+    code, out, err = invoke(capsys, "run", "point_to_point", "--excite", "chirp", "--excite-seconds", "2", "--emulate",
+                            "--set", "twin.motors.right.gain=0.9", "--out", "ex")
+    assert code == 0, err
+    assert "nmpc-khepera identify ex/excitation.csv" in out
+    code, out, err = invoke(capsys, "identify", "ex/excitation.csv")
+    assert code == 0, err
+    assert "| right | 0.9" in out
+    folder = in_tmp / "out" / "identify-ex"
+    assert {p.name for p in folder.iterdir()} == {"motors.json", "fit.png", "fit.md"}
+    code, _, err = invoke(capsys, "simulate", "sine", "--controller", "lmpc-thetaref", "--plant", "khepera",
+                          "--set", "steps=5", "--set", f"twin.motors={folder / 'motors.json'}", "--out", "sim")
+    assert code == 0, err
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["identify", "missing.csv"], "LOG: cannot read missing.csv"),
+        (["run", "point_to_point", "--excite", "steps", "--controller", "nmpc", "--emulate"], "leave out --controller"),
+        (["run", "point_to_point", "--emulate"], "--controller: required (or --excite"),
+        (["run", "point_to_point", "--excite", "chirp", "--excite-seconds", "0", "--emulate"], "--excite-seconds"),
+        (["simulate", "sine", "--controller", "lmpc-thetaref", "--set", "twin.motors=none.json"],
+         "motors file none.json: cannot read it"),
+    ],
+)
+def test_identification_errors_are_one_line_exit_2(capsys, in_tmp, args, needle):
+    code, _, err = invoke(capsys, *args)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    assert list(in_tmp.iterdir()) == []

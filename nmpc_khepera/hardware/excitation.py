@@ -1,0 +1,166 @@
+"""Open-loop motor excitation for identification: ``nmpc-khepera run --excite steps|chirp``.
+
+The robot spins in place (left = +u, right = −u), so it stays on the table,
+while each wheel sees both signs. Every sample the encoders are read, then the
+sample's command goes out; the log is what ``nmpc-khepera identify`` fits.
+
+* ``steps`` (19.4 s, padded with rest to ``duration_s``): from rest, levels
+  1 … 6 units (the break-away threshold), 10, 25 and 50 units (gain and lag),
+  then from 20 units down to 4 … 1 units while moving (the dead zone); each
+  first forwards, then backwards.
+* ``chirp`` (20 s): 40 sin(φ(t)) units with the frequency swept from 0.2 to 4 Hz.
+
+The log (CSV): ``t_s`` (when the encoders were read and the command sent),
+``command_left``, ``command_right`` (units, held until the next row),
+``encoder_left``, ``encoder_right`` (pulses).
+"""
+
+from __future__ import annotations
+
+import csv
+import enum
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ProblemError
+from ..model import MAX_WHEEL_UNITS
+
+log = logging.getLogger(__name__)
+
+COLUMNS = ("t_s", "command_left", "command_right", "encoder_left", "encoder_right")
+
+
+class Excitation(enum.Enum):
+    """The excitation signals."""
+
+    STEPS = "steps"
+    CHIRP = "chirp"
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Integer wheel commands (N, 2), each held for ``sample_s``."""
+
+    sample_s: float
+    commands: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the excitation, s."""
+        return len(self.commands) * self.sample_s
+
+
+def _staircase(sign: int) -> list[tuple[int, float]]:
+    segments = []
+    for level in range(1, 7):  # from rest: where does the wheel break away?
+        segments += [(0, 0.3), (sign * level, 0.4)]
+    for level in (10, 25, 50):  # from rest: gain and time constant
+        segments += [(0, 0.3), (sign * level, 0.5)]
+    for level in (4, 3, 2, 1):  # while moving: where does it stop (the dead zone)?
+        segments += [(sign * 20, 0.3), (sign * level, 0.4)]
+    return segments + [(0, 0.3)]
+
+
+def make_schedule(kind: Excitation | str, sample_s: float = 0.01, duration_s: float = 20.0) -> Schedule:
+    """The excitation ``kind`` sampled every ``sample_s`` s (``duration_s`` sets the chirp's length)."""
+    kind = Excitation(kind)
+    if not 0.001 <= sample_s <= 0.1:
+        raise ProblemError(f"--excite sample time: must be in [0.001, 0.1] s, got {sample_s}")
+    if kind is Excitation.STEPS:
+        units = []
+        for level, duration in _staircase(+1) + _staircase(-1):
+            units += [level] * int(round(duration / sample_s))
+        units += [0] * max(int(round(duration_s / sample_s)) - len(units), 0)
+        units = np.array(units, dtype=int)
+    else:
+        t = np.arange(int(round(duration_s / sample_s))) * sample_s
+        f0, f1 = 0.2, 4.0
+        phase = 2 * math.pi * (f0 * t + (f1 - f0) * t**2 / (2 * duration_s))
+        units = np.rint(40 * np.sin(phase)).astype(int)
+    units = np.clip(units, -MAX_WHEEL_UNITS, MAX_WHEEL_UNITS)
+    return Schedule(sample_s, np.column_stack([units, -units]))
+
+
+@dataclass
+class ExcitationLog:
+    """Times (N,), commands (N, 2) held from each time to the next, encoder counts (N, 2) read at each time."""
+
+    t: np.ndarray
+    commands: np.ndarray
+    encoders: np.ndarray
+
+    def write_csv(self, path) -> None:
+        """Write the log (see the module docstring for the columns)."""
+        with open(path, "w", newline="") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(COLUMNS)
+            for t, (ul, ur), (el, er) in zip(self.t, self.commands, self.encoders):
+                writer.writerow([f"{t:.6f}", int(ul), int(ur), int(el), int(er)])
+
+    @classmethod
+    def read_csv(cls, path) -> "ExcitationLog":
+        """Read and check a log; a ProblemError names the file and what is wrong."""
+        path = Path(path)
+        try:
+            with open(path, newline="") as handle:
+                rows = list(csv.reader(handle))
+        except OSError as error:
+            raise ProblemError(f"LOG: cannot read {path} ({error.strerror})") from None
+        if not rows or tuple(c.strip() for c in rows[0]) != COLUMNS:
+            raise ProblemError(f"LOG {path}: expected the columns {','.join(COLUMNS)} (from run --excite)")
+        try:
+            data = np.array([[float(v) for v in row] for row in rows[1:] if row], dtype=float)
+        except ValueError as error:
+            raise ProblemError(f"LOG {path}: a value is not a number ({error})") from None
+        if data.ndim != 2 or data.shape[0] < 20 or data.shape[1] != len(COLUMNS):
+            raise ProblemError(f"LOG {path}: expected at least 20 rows of {len(COLUMNS)} numbers")
+        if not np.all(np.diff(data[:, 0]) > 0):
+            raise ProblemError(f"LOG {path}: t_s must increase strictly")
+        return cls(data[:, 0], data[:, 1:3], data[:, 3:5])
+
+
+def excite_twin(twin, schedule: Schedule) -> ExcitationLog:
+    """Run the excitation on a :class:`~nmpc_khepera.plant.khepera.KheperaTwin` in simulated time."""
+    times, commands, encoders = [], [], []
+    for k, (left, right) in enumerate(schedule.commands):
+        times.append(k * schedule.sample_s)
+        encoders.append(twin.read_encoders())
+        commands.append((left, right))
+        twin.run_units(int(left), int(right), schedule.sample_s)
+    times.append(len(schedule.commands) * schedule.sample_s)
+    encoders.append(twin.read_encoders())
+    commands.append((0, 0))
+    return ExcitationLog(np.array(times), np.array(commands, float), np.array(encoders, float))
+
+
+def excite_link(link, schedule: Schedule, progress: bool = True) -> ExcitationLog:
+    """Run the excitation in real time over a :class:`~nmpc_khepera.hardware.link.SerialLink`.
+
+    The robot is stopped at the end and on every way out (errors, Ctrl-C).
+    """
+    times, commands, encoders = [], [], []
+    link.set_position(0, 0)
+    started = time.monotonic()
+    try:
+        for k, (left, right) in enumerate([*schedule.commands, (0, 0)]):
+            tick = started + k * schedule.sample_s
+            delay = tick - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            encoders.append(link.read_position())
+            times.append(time.monotonic() - started)  # the counts are those of this moment (the reply)
+            link.set_speed(int(left), int(right))
+            commands.append((left, right))
+            if progress and sys.stderr.isatty() and k % 50 == 0:
+                sys.stderr.write(f"\rexcitation {times[-1]:5.1f} / {schedule.duration_s:.1f} s")
+    finally:
+        link.stop()
+        if progress and sys.stderr.isatty():
+            sys.stderr.write("\n")
+    return ExcitationLog(np.array(times), np.array(commands, float), np.array(encoders, float))

@@ -171,6 +171,26 @@ class TwinSettings:
 
 
 @dataclass(frozen=True)
+class WheelPiSettings:
+    """Per-wheel PI speed loops on the encoders (``hardware/wheel_pi.py``), in the inner loop of each sample.
+
+    Used by the twin (``--plant khepera``) and by ``nmpc-khepera run``; off by default.
+    Gains act on speeds in units (8 mm/s): ``kp`` is dimensionless, ``ki`` in 1/s.
+    """
+
+    enabled: bool = False
+    kp: float = 0.5
+    ki: float = 20.0
+    period_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name, low, high in (("kp", 0.0, 100.0), ("ki", 0.0, 1e4), ("period_s", 0.001, 0.1)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and low <= value <= high):
+                raise ProblemError(f"wheel_pi.{name}: must be in [{low:g}, {high:g}], got {value}")
+
+
+@dataclass(frozen=True)
 class Problem:
     """One closed-loop scenario.
 
@@ -197,6 +217,8 @@ class Problem:
         How the plant deviates from the controllers' model.
     twin : TwinSettings
         Physics and camera model of the ``khepera`` plant (``twin.<field>``).
+    wheel_pi : WheelPiSettings
+        Optional per-wheel PI speed loops in the inner loop (``wheel_pi.enabled=true``).
     controller : dict
         Controller parameters (``controller.<param>``), checked by the controller.
     tuning : dict
@@ -221,6 +243,7 @@ class Problem:
     plant: PlantKind = PlantKind.IDEAL
     mismatch: Mismatch = field(default_factory=Mismatch)
     twin: TwinSettings = field(default_factory=TwinSettings)
+    wheel_pi: WheelPiSettings = field(default_factory=WheelPiSettings)
     controller: dict[str, Any] = field(default_factory=dict)
     solver: dict[str, Any] = field(default_factory=dict)
     tuning: dict[str, tuple[str, ...]] = field(default_factory=dict)

@@ -1,3 +1,4 @@
+import dataclasses
 import time
 
 import numpy as np
@@ -96,3 +97,26 @@ def test_run_command_needs_a_robot_and_a_sensible_camera(capsys, tmp_path, monke
         main(["run", "point_to_point", "--controller", "lmpc-thetameas"])
     assert stop.value.code == 2
     assert list(tmp_path.iterdir()) == []
+
+
+def test_wheel_pi_inner_loop_on_the_emulator_beats_stiction():
+    """Real time, over the pty: the PI loop reads encoders every 10 ms and reaches the target anyway."""
+    from nmpc_khepera.model import Motors, WheelMotor
+    from nmpc_khepera.problem import apply_overrides
+
+    sticky = Motors(WheelMotor(1.0, 0.03, 1.0, 3.0), WheelMotor(0.9, 0.04, 1.5, 3.5))
+    results = {}
+    for enabled in (False, True):
+        p = apply_overrides(problem(), [f"wheel_pi.enabled={str(enabled).lower()}"])
+        p = dataclasses.replace(p, twin=dataclasses.replace(p.twin, motors=sticky))
+        with KheperaEmulator(KheperaTwin(p.twin, seed=1)) as emulator:
+            emulator.twin.reset(p.x0)
+            link = SerialLink(emulator.port)
+            record = run_realtime(p, make_controller("lmpc-thetameas"), link, SyntheticSource(emulator), emulator,
+                                  progress=False)
+            final = emulator.true_pose()
+            link.close()
+        results[enabled] = np.hypot(final[0] - 0.45, final[1] - 0.45)
+        assert record.watchdog_trips == 0
+    # Open loop the last millimetres need commands below break-away: the robot sticks short of the target.
+    assert results[True] < 0.005 and results[True] < results[False]

@@ -170,3 +170,10 @@ def test_dask_local_cluster_listens_on_loopback_only():
     with dask_client("local", workers=1) as client:
         addresses = [client.scheduler.address, *client.scheduler_info()["workers"]]
     assert addresses and all(a.startswith("tcp://127.0.0.1:") for a in addresses)
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS.files()))
+def test_every_packaged_experiment_validates(name):
+    from nmpc_khepera.sweep import validate
+
+    validate(EXPERIMENTS.load(name))  # every run's problem, overrides and controller

@@ -27,6 +27,7 @@ from ..estimation.kalman import PoseEkf
 from ..model import SPEED_UNIT_M_S, UnicycleModel
 from ..problem import Problem
 from .dithering import plan
+from .wheel_pi import WheelPi
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +108,27 @@ class RunLog:
     garbled_replies: int = 0
 
 
+def _send(link, left: int, right: int, watchdog: "Watchdog") -> None:
+    link.set_speed(left, right)
+    watchdog.fed()
+    if not watchdog.is_alive():  # armed once the robot has a command to keep to
+        watchdog.start()
+
+
+def _inner_pi_loop(link, wheel_pi: WheelPi, desired_units, until: float, watchdog: "Watchdog") -> None:
+    """Per-wheel PI on the encoders every ``period_s`` until shortly before the sample ends."""
+    period = wheel_pi.settings.period_s
+    while True:
+        now = time.monotonic()
+        encoders = link.read_position()
+        elapsed = now - wheel_pi.last_read if wheel_pi.last_read is not None else 0.0
+        wheel_pi.last_read = now
+        _send(link, *wheel_pi.step(desired_units, encoders, elapsed), watchdog)
+        if now + 1.5 * period > until:
+            return
+        time.sleep(max(now + period - time.monotonic(), 0.0))
+
+
 def run_realtime(problem: Problem, controller: Controller, link, source, emulator=None, dithering: bool = False,
                  progress: bool = True) -> RunLog:
     """Run ``problem.steps`` samples of ``problem.dt`` in real time; always stops the robot at the end."""
@@ -115,6 +137,10 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
     ekf = PoseEkf(axle_length=problem.model.axle_length)
     record = RunLog()
     watchdog = Watchdog(link, 2 * ts)
+    wheel_pi = WheelPi(problem.wheel_pi) if problem.wheel_pi.enabled else None
+    if wheel_pi is not None:
+        wheel_pi.reset(link.read_position())
+        wheel_pi.last_read = time.monotonic()
     controller.reset(problem)
     reference = problem.reference
     command = Command.stop()
@@ -134,15 +160,15 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
                 if not command.is_finite:
                     command = Command.stop(Status.FALLBACK)
             left, right = model.wheel_speeds(command.v, command.omega)[0] / SPEED_UNIT_M_S
-            # Dithering: up to 50 command slots per sample, never shorter than a 2 ms serial exchange.
-            segments = plan(left, right, ts, max(ts / 50, 0.002) if dithering else None).segments
-            for index, (l_units, r_units, duration) in enumerate(segments):
-                link.set_speed(l_units, r_units)
-                watchdog.fed()
-                if not watchdog.is_alive():  # armed once the robot has a command to keep to
-                    watchdog.start()
-                if index < len(segments) - 1:
-                    time.sleep(duration)
+            if wheel_pi is not None:
+                _inner_pi_loop(link, wheel_pi, (left, right), tick + ts, watchdog)
+            else:
+                # Dithering: up to 50 command slots per sample, never shorter than a 2 ms serial exchange.
+                segments = plan(left, right, ts, max(ts / 50, 0.002) if dithering else None).segments
+                for index, (l_units, r_units, duration) in enumerate(segments):
+                    _send(link, l_units, r_units, watchdog)
+                    if index < len(segments) - 1:
+                        time.sleep(duration)
             row = {"t": t, "v": command.v, "omega": command.omega, "status": command.info.status.value,
                    "solve_time_s": command.info.solve_time_s,
                    "meas": z if z is not None else np.full(3, np.nan),

@@ -11,7 +11,7 @@ def make_plant(problem: Problem, seed: int | None = None):
     """The plant named by ``problem.plant``; ``seed`` feeds plants that draw random numbers."""
     factories = {
         PlantKind.IDEAL: lambda: IdealPlant(problem.model.axle_length, problem.mismatch),
-        PlantKind.KHEPERA: lambda: KheperaTwin(problem.twin, problem.model.axle_length, seed),
+        PlantKind.KHEPERA: lambda: KheperaTwin(problem.twin, problem.model.axle_length, seed, problem.wheel_pi),
     }
     return factories[problem.plant]()
 

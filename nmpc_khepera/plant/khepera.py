@@ -23,15 +23,18 @@ from ..command import Command
 from ..fastcall import FastFunction
 from ..hardware.dithering import plan
 from ..model import AXLE_LENGTH_M, ENCODER_PULSE_M, SPEED_UNIT_M_S, DynamicModel, UnicycleModel, wrap_angle
-from ..problem import TwinSettings
+from ..hardware.wheel_pi import WheelPi
+from ..problem import TwinSettings, WheelPiSettings
 
 
 class KheperaTwin:
     """The digital twin; ``apply(command, dt)`` like the ideal plant, plus ``measure()`` and encoders."""
 
     def __init__(self, settings: TwinSettings | None = None, axle_length: float = AXLE_LENGTH_M,
-                 seed: int | None = 0) -> None:
+                 seed: int | None = 0, wheel_pi: WheelPiSettings | None = None) -> None:
         self.settings = settings or TwinSettings()
+        # The PI loops are the host's inner loop, simulated here with the sample they run in.
+        self.wheel_pi = WheelPi(wheel_pi) if wheel_pi is not None and wheel_pi.enabled else None
         self.model = UnicycleModel(axle_length)
         self._step = FastFunction(DynamicModel(self.settings.motors, axle_length).truth_step)
         self._rng = np.random.default_rng(seed)
@@ -44,16 +47,32 @@ class KheperaTwin:
         self.encoders = np.zeros(2)  # pulses (fractional; the protocol reports the integer part)
         self.commanded = (0, 0)
         self.time = 0.0
+        if self.wheel_pi is not None:
+            self.wheel_pi.reset(self.read_encoders())
         self._history = [(0.0, self.state.copy())]
         return self.state.copy()
 
     def apply(self, command: Command, dt: float) -> np.ndarray:
         """Command (v, ω) for ``dt`` seconds through the integer, lagging, frictional wheels."""
         left, right = self.model.wheel_speeds(command.v, command.omega)[0] / SPEED_UNIT_M_S
+        if self.wheel_pi is not None:
+            self._apply_with_wheel_pi((left, right), dt)
+            return self.state.copy()
         command_time = self.settings.command_time_s if self.settings.dithering else None
         for l_units, r_units, duration in plan(left, right, dt, command_time).segments:
             self.run_units(l_units, r_units, duration)
         return self.state.copy()
+
+    def _apply_with_wheel_pi(self, desired_units, dt: float) -> None:
+        """The inner loop: every PI period, read the encoders and send the PI's integer commands."""
+        period = self.wheel_pi.settings.period_s
+        remaining, elapsed = dt, period
+        while remaining > 1e-12:
+            duration = min(period, remaining)
+            left, right = self.wheel_pi.step(desired_units, self.read_encoders(), elapsed)
+            self.run_units(left, right, duration)
+            remaining -= duration
+            elapsed = duration
 
     def run_units(self, left: int, right: int, duration: float) -> None:
         """Hold integer wheel commands for ``duration`` seconds (what the serial link does)."""

@@ -116,9 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                        default=[], help="extra folder of experiment files (repeatable)")
     _add_problem_dirs(sweep)
 
-    codegen = commands.add_parser("codegen", help="generate and compile C solvers (nmpc-rti, nmpc, lmpc-qp)")
+    codegen = commands.add_parser("codegen", help="generate and compile C solvers (nmpc-rti, nmpc-dyn, nmpc, lmpc-qp)")
     _add_problem_options(codegen)
-    codegen.add_argument("--controller", required=True, metavar="NAME", help="nmpc-rti, nmpc or lmpc-qp")
+    codegen.add_argument("--controller", required=True, metavar="NAME", help="nmpc-rti, nmpc-dyn, nmpc or lmpc-qp")
 
     bench = commands.add_parser("bench", help="time IPOPT, the generated sqpmethod and the RTI side by side")
     bench.add_argument("--horizons", default="10,20,50", metavar="N,N,...", help="horizons Np (default 10,20,50)")
@@ -290,7 +290,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_codegen(args: argparse.Namespace) -> int:
     from . import codegen
 
-    generators = {"nmpc-rti": codegen.generate_rti_package, "nmpc": codegen.generate_sqp_package,
+    generators = {"nmpc-rti": codegen.generate_rti_package, "nmpc-dyn": codegen.generate_rti_package,
+                  "nmpc": codegen.generate_sqp_package,
                   "lmpc-qp": codegen.generate_osqp_package}
     if args.controller not in generators:
         raise ProblemError(f"--controller: codegen supports {', '.join(generators)}, got {args.controller!r}")

@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import NmpcKheperaError
-from .model import NU, NX, Discretisation, UnicycleModel
+from .model import NX, SPEED_UNIT_M_S, Discretisation, DynamicModel, UnicycleModel
 from .problem import Problem
 
 log = logging.getLogger(__name__)
@@ -186,7 +186,7 @@ def cached_library(key: str, name: str, build: Callable[[], Sequence[ca.Function
 def _rti_ocp(problem: Problem, params):
     from .controllers.ocp import TrackingOcp
 
-    return TrackingOcp.build(problem, params.integrator, params.substeps, params.terminal_weight)
+    return TrackingOcp.build(problem, params.integrator, params.substeps, params.terminal_weight, params.model)
 
 
 def load_rti(problem: Problem, params) -> tuple[ca.Function, ca.Function, ca.Function]:
@@ -209,10 +209,10 @@ def rti_support_functions(problem: Problem, ocp) -> tuple[ca.Function, ca.Functi
     from .controllers.nmpc import Plan
 
     layout, h, dt = ocp.layout, problem.prediction_dt, problem.dt
-    t, x, u_prev = ca.SX.sym("t"), ca.SX.sym("x", NX), ca.SX.sym("u_prev", NU)
+    t, x, u_prev = ca.SX.sym("t"), ca.SX.sym("x", ocp.nx), ca.SX.sym("u_prev", ocp.nu)
     samples = [problem.reference.function(t + h * j) for j in range(layout.Np + 1)]
     poses = ca.vertcat(*[s[:3] for s in samples])
-    inputs = ca.vertcat(*[s[3:5] for s in samples[:-1]])
+    inputs = ca.vertcat(*[ocp.model.input_reference(s[3:5]) for s in samples[:-1]])
     parameters = ca.Function("rti_parameters", [t, x, u_prev], [ca.densify(ca.vertcat(x, poses, inputs, u_prev))],
                              ["t", "x", "u_prev"], ["p"])
     # The warm-start shift by one loop step is linear in w: build its matrix from Plan.shifted.
@@ -223,9 +223,12 @@ def rti_support_functions(problem: Problem, ocp) -> tuple[ca.Function, ca.Functi
     w = ca.SX.sym("w", layout.n_w)
     shift = ca.Function("rti_shift", [w], [ca.densify(ca.mtimes(ca.DM(np.column_stack(columns)), w))], ["w"],
                         ["w_shifted"])
-    step = UnicycleModel(problem.model.axle_length).step(Discretisation.ARCS)
-    u = ca.SX.sym("u", NU)
-    plant = ca.Function("plant_step", [x, u], [ca.densify(step(x, u, dt))], ["x", "u"], ["x_next"])
+    u = ca.SX.sym("u", ocp.nu)
+    if ocp.nx == NX:
+        x_next = UnicycleModel(problem.model.axle_length).step(Discretisation.ARCS)(x, u, dt)
+    else:  # the motors' exact hybrid step, the twin's ground truth (with the controller's motor parameters)
+        x_next = DynamicModel(problem.model.motors, problem.model.axle_length).truth_step(x, u / SPEED_UNIT_M_S, dt)[0]
+    plant = ca.Function("plant_step", [x, u], [ca.densify(x_next)], ["x", "u"], ["x_next"])
     return parameters, shift, plant
 
 
@@ -237,6 +240,7 @@ _MAIN_C = r"""/* Closed-loop real-time iteration against the generated plant: ti
 #include <time.h>
 #include "nmpc_rti.h"
 
+#define N_X {n_x}
 #define N_W {n_w}
 #define N_P {n_p}
 #define N_DATA {n_data}
@@ -244,7 +248,7 @@ _MAIN_C = r"""/* Closed-loop real-time iteration against the generated plant: ti
 #define DT {dt!r}
 #define U0_INDEX {u_index}
 
-static const casadi_real X0[3] = {{{x0}}};
+static const casadi_real X0[N_X] = {{{x0}}};
 static const casadi_real W0[N_W] = {{{w0}}};
 
 typedef struct {{ const casadi_real** arg; casadi_real** res; casadi_int* iw; casadi_real* w; int mem; }} call_t;
@@ -263,7 +267,7 @@ static void report(const char* what, double* samples, int n) {{
 }}
 
 int main(void) {{
-  static casadi_real x[3], u[2], p[N_P], data[N_DATA], w_bar[N_W], w[N_W], viol, ok, x_next[3], t_now;
+  static casadi_real x[N_X], u[2], p[N_P], data[N_DATA], w_bar[N_W], w[N_W], viol, ok, x_next[N_X], t_now;
   static double t_feedback[STEPS], t_prepare[STEPS], t_total[STEPS];
   call_t prepare, feedback, feedback_qp, parameters, shift, plant;
   SETUP(rti_prepare, prepare); SETUP(rti_feedback, feedback); SETUP(rti_feedback_qp, feedback_qp);
@@ -301,13 +305,13 @@ int main(void) {{
     double done = now();
     t_feedback[k] = fed - start; t_prepare[k] = done - prepared_from; t_total[k] = t_feedback[k] + t_prepare[k];
   }}
-  printf("nmpc-rti closed loop, %d steps of %g s (problem \"{problem}\")\n", STEPS, DT);
+  printf("{controller} closed loop, %d steps of %g s (problem \"{problem}\")\n", STEPS, DT);
   report("feedback", t_feedback, STEPS);
   report("preparation", t_prepare, STEPS);
   report("feedback+preparation", t_total, STEPS);
   printf("bounded QP steps: %d, failed: %d\n", qp_steps, failures);
   printf("final pose: %.6f %.6f %.6f\n", x[0], x[1], x[2]);
-  printf("final reference: %.6f %.6f %.6f\n", p[3], p[4], p[5]);
+  printf("final reference: %.6f %.6f %.6f\n", p[N_X], p[N_X + 1], p[N_X + 2]);
   return failures ? 1 : 0;
 }}
 """
@@ -353,14 +357,17 @@ def generate_rti_package(problem: Problem, params, out: Path) -> list[Path]:
     obj = compile_c([source], out / "nmpc_rti.o", Output.OBJECT)
     library = compile_c([obj], out / "libnmpc_rti.so")
     # The same first guess as the Python controller: a roll-out of the reference inputs from x0.
-    controller = RealTimeIteration(dataclasses.asdict(plain), name="nmpc-rti")
+    name = "nmpc-dyn" if ocp.nx > NX else "nmpc-rti"
+    controller = RealTimeIteration(dataclasses.asdict(plain), name=name)
     controller.reset(problem)
     poses, inputs = controller.preview(0.0, problem.reference)
-    X0, U0 = controller.initial_guess(0.0, np.asarray(problem.x0), poses, inputs)
+    x0 = controller.full_state(np.asarray(problem.x0))
+    X0, U0 = controller.initial_guess(0.0, x0, poses, inputs)
     main = out / "main.c"
     main.write_text(_MAIN_C.format(
-        problem=problem.name, n_w=ocp.layout.n_w, n_p=ocp.n_p, n_data=n_data, steps=problem.steps, dt=problem.dt,
-        u_index=ocp.layout.input_index(0).start, x0=", ".join(repr(float(v)) for v in problem.x0),
+        controller=name, problem=problem.name, n_x=ocp.nx, n_w=ocp.layout.n_w, n_p=ocp.n_p, n_data=n_data,
+        steps=problem.steps, dt=problem.dt, u_index=ocp.layout.input_index(0).start,
+        x0=", ".join(repr(float(v)) for v in x0),
         w0=", ".join(repr(float(v)) for v in ocp.layout.join(X0, U0)),
     ))  # fmt: skip
     executable = compile_c([main, obj], out / "rti_main", Output.EXECUTABLE)
@@ -369,7 +376,7 @@ def generate_rti_package(problem: Problem, params, out: Path) -> list[Path]:
     readme = out / "README.md"
     files = [source, header, library, main, executable]
     readme.write_text(_README.format(
-        controller="nmpc-rti", problem=problem.name, files="\n".join(f"- `{p.name}`" for p in [*files, readme]),
+        controller=name, problem=problem.name, files="\n".join(f"- `{p.name}`" for p in [*files, readme]),
         library=library.name, main=executable.name, steps=problem.steps, header=header.name, source=source.name,
         include=include, lib=lib,
         build=f"cc -O2 -fPIC -c {source.name} -I{include}\n"

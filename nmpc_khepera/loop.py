@@ -21,7 +21,7 @@ from scipy.integrate import solve_ivp
 from .command import Command, Status
 from .controllers.base import Controller
 from .errors import ProblemError
-from .estimation.kalman import KalmanSettings, PoseEkf
+from .estimation.kalman import KalmanSettings, MotorPrediction, PoseEkf
 from .model import UnicycleModel
 from .problem import Problem
 from .trajectory import Trajectory
@@ -79,6 +79,7 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
     state = plant.reset(problem.x0)
     # With a camera (the twin), the controller sees the EKF's estimate of the measurements, not the truth.
     estimator = PoseEkf(camera_filter_settings(problem), problem.model.axle_length) if measuring else None
+    motors = MotorPrediction(problem.model.motors, problem.model.axle_length) if measuring else None
     model = UnicycleModel(problem.model.axle_length)
     measured = np.full((steps + 1, 3), np.nan) if measuring else None
     estimated = np.full((steps + 1, 3), np.nan) if measuring else None
@@ -90,9 +91,10 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
             z = plant.measure()
             if z is not None:
                 measured[k] = z
-            # Predict with what the wheels can do, not with what was asked for.
+            # Predict with what the wheels did (limit, lag, friction: model.motors), not with what was asked for.
             applied = model.within_wheel_limit(np.array([command.v, command.omega]), problem.limits.wheel_speed)
-            estimate = estimator.update(times[k], z, Command(float(applied[0]), float(applied[1])))
+            motion = motors.motion(Command(float(applied[0]), float(applied[1])), dt if k else 0.0)
+            estimate = estimator.update(times[k], z, motion)
             if estimate is None or estimate.stale:
                 log.warning("t=%.3f s: no recent camera measurement; stopping the robot", times[k])
                 command = Command.stop()

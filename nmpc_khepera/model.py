@@ -315,8 +315,9 @@ def wheel_step(gain, time_constant, dead_zone, threshold, speed, units, h) -> tu
 
     Within the step the friction's sign is that of the motion (or, from rest, of
     the command), so the lag is solved exactly. A wheel at rest with
-    |u| ≤ max(b, d) stays there; one that would pass through zero stops there
-    (it may break away the other way on the next step).
+    |u| ≤ max(b, d) stays there; one that passes through zero stops there and,
+    if |u| > max(b, d), starts again the other way within the same step. The
+    step is exact for any ``h``.
 
     Returns
     -------
@@ -330,13 +331,20 @@ def wheel_step(gain, time_constant, dead_zone, threshold, speed, units, h) -> tu
     decay = ca.exp(-h / tau)
     moved = target + (speed - target) * decay
     travel = target * h + (speed - target) * tau * (1 - decay)
-    held = ca.logic_and(at_rest, ca.fabs(units) <= threshold)
+    breaks_away = ca.fabs(units) > threshold
+    held = ca.logic_and(at_rest, ca.logic_not(breaks_away))
     crossed = moved * direction < 0
-    # Time to standstill t* solves V(t*) = 0; the travel until then is target·t* + τ·V.
+    # Through zero: standstill at t* (V(t*) = 0), travel target·t* + τ·V until then; then, if the
+    # command breaks it away, a start from rest the other way for the rest of the step.
     ratio = ca.if_else(crossed, (speed - target) / (-target), 1.0)
-    travel_to_stop = target * tau * ca.log(ca.fmax(ratio, 1.0)) + tau * speed
-    speed_next = ca.if_else(ca.logic_or(held, crossed), 0.0, moved)
-    distance = ca.if_else(held, 0.0, ca.if_else(crossed, travel_to_stop, travel))
+    t_stop = tau * ca.log(ca.fmax(ratio, 1.0))
+    rest = ca.fmax(h - t_stop, 0.0)
+    target_back = gain * s * (units - dead_zone * ca.sign(units))
+    decay_back = ca.exp(-rest / tau)
+    speed_back = ca.if_else(breaks_away, target_back * (1 - decay_back), 0.0)
+    travel_back = ca.if_else(breaks_away, target_back * (rest - tau * (1 - decay_back)), 0.0)
+    speed_next = ca.if_else(held, 0.0, ca.if_else(crossed, speed_back, moved))
+    distance = ca.if_else(held, 0.0, ca.if_else(crossed, target * t_stop + tau * speed + travel_back, travel))
     return speed_next, distance
 
 

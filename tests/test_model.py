@@ -161,7 +161,8 @@ def _fine(model, wheels, units, duration, n=20000):
 
 
 @pytest.mark.parametrize("start, units", [((0.1, -0.05), (-2.5, 1.2)), ((0.0, 0.0), (5.0, -7.0)),
-                                          ((0.02, 0.03), (30.0, 1.4)), ((0.0, 0.0), (2.9, 1.4))])
+                                          ((0.02, 0.03), (30.0, 1.4)), ((0.0, 0.0), (2.9, 1.4)),
+                                          ((0.1, -0.05), (-5.0, 4.0))])  # through zero and back
 def test_wheel_step_is_exact_over_a_long_step(start, units):
     model = DynamicModel(STICKY)
     coarse_speed, coarse_travel = (np.asarray(a, float).ravel() for a in model.wheel_steps(start, units, 0.2))

@@ -89,6 +89,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
                            problem_defaults=nmpc_defaults),
     "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton, condensed)",
                                problem_defaults=nmpc_defaults),
+    "nmpc-dyn": ControllerSpec(RealTimeIteration, "RTI on the dynamic model: wheel lags, dry friction, motor commands "
+                               "(model.motors)", {"model": "dynamic"}, problem_defaults=nmpc_defaults),
     "ebcuf-a": ControllerSpec(Ebcuf, "EBCUF case A: v and ω from flatness, x and y measured (§4.4.1)", {"case": "a"}),
     "ebcuf-b": ControllerSpec(Ebcuf, "EBCUF case B: v from flatness, ω = Kp·(θ̂ − θ) (§4.4.2)", {"case": "b"}),
     "ebcuf-c": ControllerSpec(Ebcuf, "EBCUF case C: flat ω plus Kp·(θ̂ − θ) (§4.4.3, eq. 69)", {"case": "c"}),

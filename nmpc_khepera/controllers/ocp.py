@@ -15,6 +15,14 @@ the full NLP and the Gauss–Newton real-time iteration:
 
 Wheel bounds |V_l|, |V_r| ≤ ``limits.wheel_speed`` are the linear
 inequalities −V ≤ W u ≤ V, with W the Jacobian of the CasADi wheel map.
+
+Two prediction models (:class:`ModelKind`): the kinematic unicycle, and the
+dynamic model of :class:`nmpc_khepera.model.DynamicModel` (``nmpc-dyn``) whose
+states add the wheel speeds and whose inputs are the motor commands, bounded
+directly (|c| ≤ ``limits.wheel_speed`` is |u| ≤ 127 units at the default
+limit). Its input residuals act on T u = (v, ω) of the commands, about the
+commands that hold the reference in steady state (dead zone included), so Λ
+and R mean the same for both models.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..model import NU, NX, Discretisation, UnicycleModel, rk4_step
+from ..model import FRICTION_SMOOTHING_M_S, NU, NX, NX_DYNAMIC, SPEED_UNIT_M_S, Discretisation, DynamicModel, UnicycleModel, rk4_step
 from ..problem import Problem
 
 
@@ -47,31 +55,33 @@ class OcpLayout:
 
     Np: int
     Nc: int
+    nx: int = NX
+    nu: int = NU
 
     @property
     def n_w(self) -> int:
         """Length of w."""
-        return NX * (self.Np + 1) + NU * (self.Nc + 1)
+        return self.nx * (self.Np + 1) + self.nu * (self.Nc + 1)
 
     def state_index(self, j: int) -> slice:
         """Where X_j sits in w."""
-        start = j * NX + min(j, self.Nc + 1) * NU
-        return slice(start, start + NX)
+        start = j * self.nx + min(j, self.Nc + 1) * self.nu
+        return slice(start, start + self.nx)
 
     def input_index(self, j: int) -> slice:
         """Where the input used at stage j (U_min(j, Nc)) sits in w."""
         i = min(j, self.Nc)
-        start = (i + 1) * NX + i * NU
-        return slice(start, start + NU)
+        start = (i + 1) * self.nx + i * self.nu
+        return slice(start, start + self.nu)
 
     def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States (Np+1, 3) and stage inputs (Np, 2) of a decision vector."""
+        """States (Np+1, nx) and stage inputs (Np, nu) of a decision vector."""
         X = np.array([w[self.state_index(j)] for j in range(self.Np + 1)])
         U = np.array([w[self.input_index(j)] for j in range(self.Np)])
         return X, U
 
     def join(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """The decision vector of states (Np+1, 3) and inputs (≥ Nc+1, 2)."""
+        """The decision vector of states (Np+1, nx) and inputs (≥ Nc+1, nu)."""
         w = np.zeros(self.n_w)
         for j in range(self.Np + 1):
             w[self.state_index(j)] = X[j]
@@ -107,7 +117,7 @@ def state_residual(x: ca.SX, reference: ca.SX, sqrt_q: np.ndarray) -> ca.SX:
 
 
 def discrete_dynamics(problem: Problem, integrator: Integrator, substeps: int) -> ca.Function:
-    """``F(x, u) -> x⁺`` over one prediction step ``horizon.dt`` (or ``dt``)."""
+    """``F(x, u) -> x⁺`` of the kinematic unicycle over one prediction step ``horizon.dt`` (or ``dt``)."""
     model = UnicycleModel(problem.model.axle_length)
     h = problem.prediction_dt
     x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
@@ -118,6 +128,69 @@ def discrete_dynamics(problem: Problem, integrator: Integrator, substeps: int) -
     return ca.Function("F", [x, u], [x_next], ["x", "u"], ["x_next"])
 
 
+class ModelKind(enum.Enum):
+    """The prediction model of the nonlinear MPCs."""
+
+    KINEMATIC = "kinematic"  # state (x, y, θ), input (v, ω)
+    DYNAMIC = "dynamic"  # state (x, y, θ, V_l, V_r), input the wheel commands (c_l, c_r) in m/s = units · 8 mm/s
+
+
+@dataclass(frozen=True)
+class OcpModel:
+    """What the OCP needs of its prediction model.
+
+    Parameters
+    ----------
+    nx, nu : int
+        State and input sizes; the first three states are the pose.
+    dynamics : casadi.Function
+        ``F(x, u) -> x⁺`` over one prediction step.
+    to_unicycle : ndarray (2, nu)
+        T with (v, ω) = T u: the input weights Λ and R act on T u, so they mean the same for both models.
+    bound_matrix : ndarray (2, nu)
+        B with the bounded wheel quantities B u (|B u| ≤ ``limits.wheel_speed``).
+    input_reference : casadi.Function
+        ``(v, ω) -> u``: the input that holds the reference's (v, ω) in steady state.
+    """
+
+    kind: ModelKind
+    nx: int
+    nu: int
+    dynamics: ca.Function
+    to_unicycle: np.ndarray
+    bound_matrix: np.ndarray
+    input_reference: ca.Function
+
+    @classmethod
+    def build(cls, problem: Problem, kind: ModelKind, integrator: Integrator, substeps: int) -> "OcpModel":
+        """The model of ``kind`` for ``problem`` (its axle length and, for the dynamic model, ``model.motors``)."""
+        unicycle = UnicycleModel(problem.model.axle_length)
+        W = unicycle.wheel_matrix
+        vw = ca.SX.sym("vw", NU)
+        if kind is ModelKind.KINEMATIC:
+            return cls(kind, NX, NU, discrete_dynamics(problem, integrator, substeps), np.eye(NU), W,
+                       ca.Function("input_reference", [vw], [vw]))
+        motors = problem.model.motors
+        dynamic = DynamicModel(motors, problem.model.axle_length)
+        z, c = ca.SX.sym("z", NX_DYNAMIC), ca.SX.sym("c", NU)
+        # The wheels are stiff next to the prediction step (τ = 30 ms, h = 50 … 160 ms): enough RK4
+        # substeps that h_sub·|λ| ≤ 1, λ the fastest eigenvalue of the lag with the smoothed friction.
+        fastest = max((1 + m.gain * SPEED_UNIT_M_S * m.dead_zone_units / FRICTION_SMOOTHING_M_S) / m.time_constant_s
+                      for m in (motors.left, motors.right))
+        substeps = max(substeps, int(math.ceil(problem.prediction_dt * fastest)))
+        # The motors take units; the OCP's input is the same command in m/s (units · 8 mm/s).
+        z_next = dynamic.rk4(z, c / SPEED_UNIT_M_S, problem.prediction_dt, substeps)
+        F = ca.Function("F", [z, c], [z_next], ["x", "u"], ["x_next"])
+        wheels = ca.mtimes(ca.DM(W), vw)
+        # The steady-state command of each wheel: k s (|u| − d) = |V| ⇒ u = V/(k s) + d·sign V.
+        commands = ca.vertcat(*[
+            wheels[i] / motor.gain + SPEED_UNIT_M_S * motor.dead_zone_units * ca.sign(wheels[i])
+            for i, motor in enumerate((motors.left, motors.right))
+        ])
+        return cls(kind, NX_DYNAMIC, NU, F, np.linalg.inv(W), np.eye(NU),
+                   ca.Function("input_reference", [vw], [commands]))
+
+
 @dataclass
 class TrackingOcp:
     """The OCP's symbols: decision vector, parameters, residuals, constraints.
@@ -126,12 +199,13 @@ class TrackingOcp:
     """
 
     layout: OcpLayout
+    model: OcpModel
     w: ca.SX
     p: ca.SX
     residual: ca.SX  # stacked least-squares residuals
     equalities: ca.SX  # X_0 − x̂ and the shooting gaps
-    wheels: ca.SX  # W U_i for i = 0 … Nc
-    wheel_matrix: np.ndarray  # W of (V_l, V_r) = W (v, ω)
+    wheels: ca.SX  # B U_i for i = 0 … Nc
+    wheel_matrix: np.ndarray  # B of the bounded wheel quantities B u
     wheel_limit: float
     dynamics: ca.Function
     constraints: ca.SX  # all of g, stage by stage: X_0 − x̂, then (W U_j, gap_j) for each stage
@@ -154,41 +228,53 @@ class TrackingOcp:
         return ca.sumsqr(self.residual)
 
     @classmethod
-    def build(cls, problem: Problem, integrator: Integrator, substeps: int, terminal_weight: float) -> "TrackingOcp":
+    def build(cls, problem: Problem, integrator: Integrator, substeps: int, terminal_weight: float,
+              kind: ModelKind = ModelKind.KINEMATIC) -> "TrackingOcp":
         Np, Nc = problem.horizon.Np, problem.horizon.Nc
-        layout = OcpLayout(Np, Nc)
+        model = OcpModel.build(problem, kind, integrator, substeps)
+        nx, nu = model.nx, model.nu
+        layout = OcpLayout(Np, Nc, nx, nu)
         weights = OcpWeights.from_problem(problem, terminal_weight)
-        F = discrete_dynamics(problem, integrator, substeps)
-        W = UnicycleModel(problem.model.axle_length).wheel_matrix
+        F, B, T = model.dynamics, ca.DM(model.bound_matrix), ca.DM(model.to_unicycle)
         w = ca.SX.sym("w", layout.n_w)
-        x_hat = ca.SX.sym("x_hat", NX)
+        x_hat = ca.SX.sym("x_hat", nx)
         refs = ca.SX.sym("refs", NX, Np + 1)
-        u_refs = ca.SX.sym("u_refs", NU, Np)
-        u_prev = ca.SX.sym("u_prev", NU)
+        u_refs = ca.SX.sym("u_refs", nu, Np)
+        u_prev = ca.SX.sym("u_prev", nu)
         X = [w[layout.state_index(j)] for j in range(Np + 1)]
         U = [w[layout.input_index(j)] for j in range(Np)]
         residuals, equalities, wheels = [], [X[0] - x_hat], []
-        constraints, kinds = [X[0] - x_hat], [True] * NX
+        constraints, kinds = [X[0] - x_hat], [True] * nx
         previous = u_prev
         for j in range(Np):
             residuals.append(state_residual(X[j], refs[:, j], weights.state))
-            residuals.append(weights.inputs * (U[j] - u_refs[:, j]))
+            residuals.append(weights.inputs * ca.mtimes(T, U[j] - u_refs[:, j]))
             if j <= Nc:
                 if np.any(weights.increments):
-                    residuals.append(weights.increments * (U[j] - previous))
+                    residuals.append(weights.increments * ca.mtimes(T, U[j] - previous))
                     previous = U[j]
-                wheels.append(ca.mtimes(ca.DM(W), U[j]))
+                wheels.append(ca.mtimes(B, U[j]))
                 constraints.append(wheels[-1])
                 kinds += [False] * NU
             equalities.append(F(X[j], U[j]) - X[j + 1])
             constraints.append(equalities[-1])
-            kinds += [True] * NX
+            kinds += [True] * nx
         residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state))
         p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev)
-        return cls(layout, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels), W,
-                   problem.limits.wheel_speed, F, ca.vertcat(*constraints), np.array(kinds))
+        return cls(layout, model, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels),
+                   model.bound_matrix, problem.limits.wheel_speed, F, ca.vertcat(*constraints), np.array(kinds))
+
+    @property
+    def nx(self) -> int:
+        """State size of the prediction model."""
+        return self.layout.nx
+
+    @property
+    def nu(self) -> int:
+        """Input size of the prediction model."""
+        return self.layout.nu
 
     def parameters(self, x_hat, reference_poses: np.ndarray, reference_inputs: np.ndarray, u_prev) -> np.ndarray:
-        """Numeric p from the pose, reference poses (Np+1, 3), reference inputs (Np, 2) and u(k−1)."""
+        """Numeric p from the state, reference poses (Np+1, 3), reference inputs (Np, nu) and u(k−1)."""
         return np.concatenate([np.asarray(x_hat, float), reference_poses.ravel(), reference_inputs.ravel(),
                                np.asarray(u_prev, float)])

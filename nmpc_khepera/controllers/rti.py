@@ -31,7 +31,6 @@ import numpy as np
 
 from ..command import Command, Status
 from ..fastcall import FastFunction
-from ..model import NU, NX
 from ..problem import Problem
 from ..references import Reference
 from .nmpc import PredictiveBase
@@ -78,20 +77,21 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Functi
     """
     layout = ocp.layout
     Np, Nc = layout.Np, layout.Nc
-    n_u = NU * (Nc + 1)
-    n_x = NX * (Np + 1)
+    nx, nu = ocp.nx, ocp.nu  # of the prediction model
+    n_u = nu * (Nc + 1)
+    n_x = nx * (Np + 1)
     w_bar = ca.SX.sym("w_bar", layout.n_w)
     p = ca.SX.sym("p", ocp.n_p)
     X = [w_bar[layout.state_index(j)] for j in range(Np + 1)]
     U_dec = [w_bar[layout.input_index(i)] for i in range(Nc + 1)]
     # Condensing: δx_j = Γ_j δx₀ + Φ_j δU + c_j along the shooting nodes.
-    Gamma, Phi, c = [ca.DM.eye(NX)], [ca.DM.zeros(NX, n_u)], [ca.DM.zeros(NX)]
+    Gamma, Phi, c = [ca.DM.eye(nx)], [ca.DM.zeros(nx, n_u)], [ca.DM.zeros(nx)]
     for j in range(Np):
         i = min(j, Nc)
         x_next = ocp.dynamics(X[j], U_dec[i])
         A, B = ca.jacobian(x_next, X[j]), ca.jacobian(x_next, U_dec[i])
-        select = ca.DM.zeros(NU, n_u)
-        select[:, NU * i : NU * (i + 1)] = ca.DM.eye(NU)
+        select = ca.DM.zeros(nu, n_u)
+        select[:, nu * i : nu * (i + 1)] = ca.DM.eye(nu)
         Gamma.append(ca.mtimes(A, Gamma[-1]))
         Phi.append(ca.mtimes(A, Phi[-1]) + ca.mtimes(B, select))
         c.append(ca.mtimes(A, c[-1]) + x_next - X[j + 1])
@@ -124,22 +124,22 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Functi
     # Preparation: the condensing, then one LDLᵀ solve for both right-hand sides.
     K = ca.solve(H_, ca.horzcat(g0_, G_), "ldl")
     packed = [ca.vec(K), ca.vec(H_), g0_, ca.vec(G_), ca.vec(Gamma_), ca.vec(Phi_), c_, wheels_]
-    sizes = [n_u * (1 + NX), n_u * n_u, n_u, n_u * NX, n_x * NX, n_x * n_u, n_x, n_u]
+    sizes = [n_u * (1 + nx), n_u * n_u, n_u, n_u * nx, n_x * nx, n_x * n_u, n_x, n_u]
     prepare = ca.Function("rti_prepare", [w_mx, p_mx], [ca.densify(ca.vertcat(*packed))], ["w_bar", "p"],
                           ["data"])
     n_data = int(sum(sizes))
 
     # Feedback in MX: unpack, unconstrained step, QP only when a bound is violated.
     data = ca.MX.sym("data", n_data)
-    w_in, x_hat = ca.MX.sym("w_bar", layout.n_w), ca.MX.sym("x_hat", NX)
+    w_in, x_hat = ca.MX.sym("w_bar", layout.n_w), ca.MX.sym("x_hat", nx)
     parts, offset = [], 0
     for size in sizes:
         parts.append(data[offset : offset + size])
         offset += size
     K_, H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = parts
-    K_ = ca.reshape(K_, n_u, 1 + NX)
-    H_, G_ = ca.reshape(H_, n_u, n_u), ca.reshape(G_, n_u, NX)
-    Gamma_, Phi_ = ca.reshape(Gamma_, n_x, NX), ca.reshape(Phi_, n_x, n_u)
+    K_ = ca.reshape(K_, n_u, 1 + nx)
+    H_, G_ = ca.reshape(H_, n_u, n_u), ca.reshape(G_, n_u, nx)
+    Gamma_, Phi_ = ca.reshape(Gamma_, n_x, nx), ca.reshape(Phi_, n_x, n_u)
     dx0 = x_hat - w_in[layout.state_index(0)]
     du_free = -(K_[:, 0] + ca.mtimes(K_[:, 1:], dx0))
     limit = ocp.wheel_limit
@@ -154,10 +154,10 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Functi
         parts = []
         for j in range(Np + 1):
             index = layout.state_index(j)
-            parts.append(w_in[index] + dX[NX * j : NX * (j + 1)])
+            parts.append(w_in[index] + dX[nx * j : nx * (j + 1)])
             if j <= Nc:
                 index = layout.input_index(j)
-                parts.append(w_in[index] + du[NU * j : NU * (j + 1)])
+                parts.append(w_in[index] + du[nu * j : nu * (j + 1)])
         return ca.densify(ca.vertcat(*parts))  # the layout's order: X_0, U_0, X_1, U_1, …
 
     inputs, names = [data, w_in, x_hat], ["data", "w_bar", "x_hat"]
@@ -205,6 +205,7 @@ class RealTimeIteration(PredictiveBase):
         if not np.all(np.isfinite(x_hat)):
             log.warning("t=%.3f s: non-finite measurement %s", t, x_hat)
             return self.fallback(t, Status.FALLBACK, 0, time.perf_counter())
+        x_hat = self.full_state(x_hat)
         if self._t_prepared is None or abs(self._t_prepared - t) > 1e-12:
             # First sample (or a missed preparation): prepare around the measurement itself.
             self._prepare_for(t, x_hat, reference)

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..command import Command
 from ..fastcall import FastFunction
-from ..model import AXLE_LENGTH_M, Discretisation, UnicycleModel, wrap_angle
+from ..model import AXLE_LENGTH_M, SPEED_UNIT_M_S, Discretisation, DynamicModel, Motors, UnicycleModel, wrap_angle
 
 #: χ² quantile with 3 degrees of freedom at 99.9 %: innovations beyond it are outliers.
 GATE_3DOF_999 = 16.266
@@ -135,6 +135,32 @@ class _PoseFilter(abc.ABC):
                 self._t_measured = t
         stale = self._t_measured is None or t - self._t_measured > self.settings.stale_after
         return Estimate(self.pose.copy(), self.P.copy(), stale, accepted, rejected)
+
+
+class MotorPrediction:
+    """What the wheels did over the last sample, predicted from the commands with the motor model.
+
+    The filters predict with the robot's motion; a lagging motor does not do
+    what was asked within the sample (a 30 … 100 ms lag against a 120 ms
+    sample), and a filter that believes the command gates good frames out.
+    ``motion(command, dt)`` returns the (v, ω) that covers the same wheel
+    travel as the motors' exact step (:class:`~nmpc_khepera.model.DynamicModel`).
+    """
+
+    def __init__(self, motors: Motors, axle_length: float = AXLE_LENGTH_M) -> None:
+        self._model = UnicycleModel(axle_length)
+        self._steps = FastFunction(DynamicModel(motors, axle_length).wheel_steps)
+        self.wheels = np.zeros(2)
+
+    def motion(self, command: Command, dt: float) -> Command:
+        """The mean (v, ω) over ``dt`` s of the wheels under ``command``; advances the wheel speeds."""
+        if dt <= 0:
+            return Command.stop()
+        units = self._model.wheel_speeds(command.v, command.omega)[0] / SPEED_UNIT_M_S
+        wheels, travel = self._steps(self.wheels, units, dt)
+        self.wheels = wheels.copy()
+        left, right = travel / dt
+        return Command((left + right) / 2, (right - left) / self._model.axle_length)
 
 
 class PoseEkf(_PoseFilter):

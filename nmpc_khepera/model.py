@@ -409,14 +409,25 @@ class DynamicModel:
         return ca.Function("dynamic_truth_step", [z, u, h], [ca.vertcat(pose, wheels), travel],
                            ["z", "u", "h"], ["z_next", "travel"])
 
-    def rk4(self, z: ca.SX, u: ca.SX, h: float, substeps: int = 1) -> ca.SX:
-        """Classical RK4 of the smooth model over ``h`` (for the OCP)."""
-        f = self.rhs
+    def smooth_step(self, z: ca.SX, u: ca.SX, h: float, substeps: int = 1) -> ca.SX:
+        """The smooth model over ``h`` s for the OCP, in ``substeps`` exponential-integrator steps.
+
+        Each substep solves the lag exactly with the smooth friction k·s·d·tanh(V/ε)
+        frozen at the substep's start (exact when d = 0), and moves the pose along
+        the arc of the wheels' mean speeds over the substep. Unlike RK4 it is
+        stable for any step, however short the motors' time constant.
+        """
+        s = SPEED_UNIT_M_S
         step = h / substeps
+        pose, wheels = z[:NX], [z[3], z[4]]
         for _ in range(substeps):
-            k1 = f(z, u)
-            k2 = f(z + step / 2 * k1, u)
-            k3 = f(z + step / 2 * k2, u)
-            k4 = f(z + step * k3, u)
-            z = z + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return z
+            travel = []
+            for i, motor in enumerate((self.motors.left, self.motors.right)):
+                target = motor.gain * s * (u[i] - motor.dead_zone_units * ca.tanh(wheels[i] / FRICTION_SMOOTHING_M_S))
+                decay = np.exp(-step / motor.time_constant_s)
+                travel.append(target * step + (wheels[i] - target) * motor.time_constant_s * (1 - decay))
+                wheels[i] = target + (wheels[i] - target) * decay
+            v = (travel[0] + travel[1]) / (2 * step)
+            omega = (travel[1] - travel[0]) / (self.axle_length * step)
+            pose = arcs_step(pose, ca.vertcat(v, omega), step)
+        return ca.vertcat(pose, wheels[0], wheels[1])

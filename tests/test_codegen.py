@@ -32,18 +32,19 @@ def test_key_depends_on_problem_and_settings():
     assert a != codegen.artefact_key("nmpc-rti", small(), make_controller("nmpc-rti", {"substeps": 2}).params)
 
 
-def test_compiled_rti_equals_in_process_rti_and_is_cached():
-    problem = small()
-    python, _ = run(problem, "nmpc-rti")
-    compiled_problem = configure(load_problem("sine"), "nmpc-rti", [*SMALL, "controller.compiled=true"])
-    compiled, _ = run(compiled_problem, "nmpc-rti")
+@pytest.mark.parametrize("name", ["nmpc-rti", "nmpc-dyn"])
+def test_compiled_rti_equals_in_process_rti_and_is_cached(name):
+    problem = small(name)
+    python, _ = run(problem, name)
+    compiled_problem = configure(load_problem("sine"), name, [*SMALL, "controller.compiled=true"])
+    compiled, _ = run(compiled_problem, name)
     np.testing.assert_allclose(compiled.pose, python.pose, atol=1e-10)
     np.testing.assert_allclose(np.column_stack([compiled.v, compiled.omega]),
                                np.column_stack([python.v, python.omega]), atol=1e-9)
-    folder = codegen.cache_root() / codegen.artefact_key("nmpc-rti", problem, make_controller("nmpc-rti").params)
+    folder = codegen.cache_root() / codegen.artefact_key("nmpc-rti", problem, make_controller(name).params)
     library = folder / "libnmpc_rti.so"
     stamp = library.stat().st_mtime_ns
-    run(compiled_problem, "nmpc-rti")  # a second run loads, it does not recompile
+    run(compiled_problem, name)  # a second run loads, it does not recompile
     assert library.stat().st_mtime_ns == stamp
 
 
@@ -101,6 +102,13 @@ def test_codegen_command_builds_a_running_c_main(tmp_path, capsys):
     final = [float(v) for v in result.stdout.split("final pose:")[1].split()[:3]]
     reference = [float(v) for v in result.stdout.split("final reference:")[1].split()[:3]]
     assert np.hypot(final[0] - reference[0], final[1] - reference[1]) < 5e-3
+    assert main(["codegen", "sine", "--controller", "nmpc-dyn", *sum((["--set", a] for a in SMALL), []),
+                 "--out", str(tmp_path / "dyn")]) == 0
+    result = subprocess.run([str(tmp_path / "dyn" / "rti_main")], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and result.stdout.startswith("nmpc-dyn closed loop"), result.stdout + result.stderr
+    final = [float(v) for v in result.stdout.split("final pose:")[1].split()[:3]]
+    reference = [float(v) for v in result.stdout.split("final reference:")[1].split()[:3]]
+    assert np.hypot(final[0] - reference[0], final[1] - reference[1]) < 5e-3  # against its own exact motors
     assert main(["codegen", "sine", "--controller", "lmpc-qp", "--out", str(tmp_path / "qp")]) == 0
     assert (tmp_path / "qp" / "liblmpc_qp.so").is_file() and (tmp_path / "qp" / "osqp").is_dir()
     assert main(["codegen", "sine", "--controller", "lmpc-du", "--out", str(tmp_path / "bad")]) == 2

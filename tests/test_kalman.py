@@ -97,3 +97,17 @@ def test_residual_is_wrapped(theta):
     ekf.update(0.0, np.array([0.0, 0.0, theta]))
     estimate = ekf.update(0.01, np.array([0.0, 0.0, -theta]))  # 0.02 rad away, across the branch cut
     assert abs(wrap_angle(estimate.pose[2] - theta)) < 0.03
+
+
+def test_motor_prediction_is_the_lagging_wheels_mean_motion():
+    from nmpc_khepera.estimation.kalman import MotorPrediction
+    from nmpc_khepera.model import Motors, WheelMotor
+
+    lag = 0.1
+    prediction = MotorPrediction(Motors(WheelMotor(time_constant_s=lag), WheelMotor(time_constant_s=lag)))
+    first = prediction.motion(Command(0.1, 0.0), 0.12)
+    # From rest, the mean speed over h of a first-order lag: v (1 − τ/h (1 − e^{−h/τ})).
+    assert first.v == pytest.approx(0.1 * (1 - lag / 0.12 * (1 - np.exp(-1.2))), rel=1e-9)
+    assert first.omega == pytest.approx(0.0, abs=1e-12)
+    later = [prediction.motion(Command(0.1, 0.0), 0.12).v for _ in range(20)][-1]
+    assert later == pytest.approx(0.1, rel=1e-6)  # settled: the command itself

@@ -199,10 +199,12 @@ def test_smooth_model_agrees_with_the_exact_one_while_moving():
     for _ in range(100):  # 0.2 s in 2 ms steps
         exact = np.asarray(model.truth_step(exact, u, 0.002)[0], float).ravel()
     z_sym, u_sym = ca.SX.sym("z", 5), ca.SX.sym("u", 2)
-    smooth = ca.Function("f", [z_sym, u_sym], [model.rk4(z_sym, u_sym, 0.2, 100)])
+    smooth = ca.Function("f", [z_sym, u_sym], [model.smooth_step(z_sym, u_sym, 0.2, 10)])
     approx = np.asarray(smooth(z, u), float).ravel()
-    assert approx[3:] == pytest.approx(exact[3:], abs=2e-5)  # tanh(V/ε) = sign V once |V| ≫ ε
-    assert approx[:3] == pytest.approx(exact[:3], abs=1e-5)
+    assert approx[3:] == pytest.approx(exact[3:], abs=1e-7)  # tanh(V/ε) = sign V once |V| ≫ ε
+    assert approx[:3] == pytest.approx(exact[:3], abs=1e-6)
+    rhs = np.asarray(model.rhs(exact, u), float).ravel()  # the ODE: at rest it is the lag's slope
+    assert rhs[3] == pytest.approx((STICKY.left.gain * SPEED_UNIT_M_S * (12 - 2) - exact[3]) / 0.05, rel=1e-6)
 
 
 def test_motors_file_round_trip_and_errors(tmp_path):

@@ -118,3 +118,64 @@ def test_unknown_solver_option_is_one_clear_error():
     problem = dataclasses.replace(problem, solver={})
     with pytest.raises(Exception, match="controller.solver"):
         make_controller("nmpc", {"solver": "magic"})
+
+
+# ---- nmpc-dyn: the RTI on the dynamic model ------------------------------------------------------------------
+
+LAG_100MS = [f"{who}.motors.{side}.time_constant_s=0.1" for who in ("twin", "model") for side in ("left", "right")]
+
+
+def test_dynamic_ocp_model_matches_the_exact_motor_step():
+    """Without dry friction the smooth model is the exact one: F of the OCP against truth_step."""
+    from nmpc_khepera.controllers.ocp import Integrator, ModelKind, OcpModel
+    from nmpc_khepera.model import SPEED_UNIT_M_S, DynamicModel
+
+    problem = configure(load_problem("figure_eight"), "nmpc-dyn", ["dt=0.12", *LAG_100MS])
+    model = OcpModel.build(problem, ModelKind.DYNAMIC, Integrator.RK4, 1)
+    z, c = np.array([0.1, -0.05, 0.7, 0.05, 0.08]), np.array([0.12, -0.04])
+    exact = DynamicModel(problem.model.motors, problem.model.axle_length)
+    zz = z.copy()
+    for _ in range(120):  # 0.12 s in 1 ms exact steps
+        zz = np.asarray(exact.truth_step(zz, c / SPEED_UNIT_M_S, 0.001)[0], float).ravel()
+    predicted = np.asarray(model.dynamics(z, c), float).ravel()
+    np.testing.assert_allclose(predicted[3:], zz[3:], atol=1e-12)  # the lag is solved exactly
+    np.testing.assert_allclose(predicted[:3], zz[:3], atol=1e-5)  # 20 ms arcs against 1 ms ones
+
+
+def test_dynamic_input_reference_holds_the_reference_speeds_against_the_dead_zone():
+    from nmpc_khepera.controllers.ocp import Integrator, ModelKind, OcpModel
+
+    sticky = [f"model.motors.{side}.dead_zone_units=2" for side in ("left", "right")]
+    problem = configure(load_problem("figure_eight"), "nmpc-dyn", sticky)
+    model = OcpModel.build(problem, ModelKind.DYNAMIC, Integrator.RK4, 1)
+    v, omega = 0.06, 0.8
+    wheels = np.array([v - omega * problem.model.axle_length / 2, v + omega * problem.model.axle_length / 2])
+    c = np.asarray(model.input_reference(np.array([v, omega])), float).ravel()
+    z = np.array([0.0, 0.0, 0.0, *wheels])
+    after = np.asarray(model.dynamics(z, c), float).ravel()
+    np.testing.assert_allclose(after[3:], wheels, rtol=1e-6)  # the wheels stay at the reference speeds
+    assert np.all(np.abs(c) > np.abs(wheels))  # the commands include the dead zone
+
+
+@pytest.mark.parametrize("ts", ["0.12", "0.02"])
+def test_nmpc_dyn_tracks_the_figure_eight_better_than_nmpc_rti_with_a_100_ms_lag(ts):
+    rms, peak = {}, {}
+    for name in ("nmpc-rti", "nmpc-dyn"):
+        problem = configure(load_problem("figure_eight"), name,
+                            ["plant=khepera", f"dt={ts}", f"steps={int(round(15 / float(ts)))}",
+                             "reference.period=15", "x0=0,0,0.7853981633974483", *LAG_100MS])
+        trajectory, _ = run(problem, name, seed=0)
+        errors = np.hypot(trajectory.x - trajectory.x_ref, trajectory.y - trajectory.y_ref)
+        rms[name] = np.sqrt(np.mean(errors**2))
+        peak[name] = max(np.abs(trajectory.v_left).max(), np.abs(trajectory.v_right).max())
+        assert np.all(trajectory.status[:-1] == "ok")
+    assert rms["nmpc-dyn"] < 0.8 * rms["nmpc-rti"]
+    assert all(p <= problem.limits.wheel_speed * (1 + 1e-12) for p in peak.values())  # |u| ≤ 127 units
+
+
+def test_nmpc_dyn_respects_the_motor_bound_when_it_is_active():
+    problem = configure(load_problem("sine"), "nmpc-dyn", ["plant=khepera", "dt=0.05", "limits.wheel_speed=0.12",
+                                                           "x0=-0.04,0.06,3.93", "steps=200"])
+    trajectory, _ = run(problem, "nmpc-dyn")
+    wheels = np.maximum(np.abs(trajectory.v_left), np.abs(trajectory.v_right))
+    assert wheels.max() <= 0.12 * (1 + 1e-12) and wheels.max() > 0.119

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..model import FRICTION_SMOOTHING_M_S, NU, NX, NX_DYNAMIC, SPEED_UNIT_M_S, Discretisation, DynamicModel, UnicycleModel, rk4_step
+from ..model import NU, NX, NX_DYNAMIC, SPEED_UNIT_M_S, Discretisation, DynamicModel, UnicycleModel, rk4_step
 from ..problem import Problem
 
 
@@ -173,13 +173,10 @@ class OcpModel:
         motors = problem.model.motors
         dynamic = DynamicModel(motors, problem.model.axle_length)
         z, c = ca.SX.sym("z", NX_DYNAMIC), ca.SX.sym("c", NU)
-        # The wheels are stiff next to the prediction step (τ = 30 ms, h = 50 … 160 ms): enough RK4
-        # substeps that h_sub·|λ| ≤ 1, λ the fastest eigenvalue of the lag with the smoothed friction.
-        fastest = max((1 + m.gain * SPEED_UNIT_M_S * m.dead_zone_units / FRICTION_SMOOTHING_M_S) / m.time_constant_s
-                      for m in (motors.left, motors.right))
-        substeps = max(substeps, int(math.ceil(problem.prediction_dt * fastest)))
+        # Exponential-integrator substeps of at most 20 ms: the lag is exact, the pose's arcs accurate.
+        substeps = max(substeps, int(math.ceil(problem.prediction_dt / 0.02 - 1e-9)))
         # The motors take units; the OCP's input is the same command in m/s (units · 8 mm/s).
-        z_next = dynamic.rk4(z, c / SPEED_UNIT_M_S, problem.prediction_dt, substeps)
+        z_next = dynamic.smooth_step(z, c / SPEED_UNIT_M_S, problem.prediction_dt, substeps)
         F = ca.Function("F", [z, c], [z_next], ["x", "u"], ["x_next"])
         wheels = ca.mtimes(ca.DM(W), vw)
         # The steady-state command of each wheel: k s (|u| − d) = |V| ⇒ u = V/(k s) + d·sign V.

@@ -1,5 +1,9 @@
 """Linear vs nonlinear MPC vs flatness vs classical baselines, on the ideal plant and the Khepera twin.
 
+``nmpc-dyn`` (the RTI on the dynamic model, with the default motors: 30 ms
+lags) runs beside ``nmpc-rti``; on the ideal plant its motor model is a
+mismatch, on the twin it is the truth.
+
 Run with ``nmpc-khepera sweep linear_vs_nonlinear --workers 2 --report``
 (``--dask local`` or ``--dask ADDRESS`` for a cluster): it writes
 ``out/sweep-linear_vs_nonlinear/report.md``. ``make demo`` runs a reduced grid
@@ -14,7 +18,7 @@ from nmpc_khepera.problem import load_problem
 from nmpc_khepera.sweep import Experiment, RunSpec, main
 
 #: Controllers on every scenario; EBCUF case C only on fixed targets, ebcuf-track only on moving ones.
-CONTROLLERS = ("lmpc-thetaref", "lmpc-du", "lmpc-qp", "nmpc", "nmpc-rti", "kanayama", "dfl")
+CONTROLLERS = ("lmpc-thetaref", "lmpc-du", "lmpc-qp", "nmpc", "nmpc-rti", "nmpc-dyn", "kanayama", "dfl")
 #: (name, problem, extra overrides)
 SCENARIOS = (
     *((f"point_{case}", "point_to_point", (f"x0={','.join(f'{v:.17g}' for v in x0)}",))

@@ -32,6 +32,10 @@ COLUMNS = (
 )
 
 
+#: Controller pairs whose RMS ratio the conclusions report: linear vs nonlinear, kinematic vs dynamic model.
+RATIO_PAIRS = (("lmpc-thetaref", "nmpc-rti"), ("nmpc-rti", "nmpc-dyn"))
+
+
 def _controller(label: str) -> str:
     return label.rsplit(" s", 1)[0]
 
@@ -78,15 +82,14 @@ def conclusions(groups: dict[str, dict[str, list]]) -> str:
         worst = max(means, key=means.get)
         lines.append(f"- {group}: lowest mean RMS error {best} ({means[best] * 1e3:.2f} mm), highest {worst} "
                      f"({means[worst] * 1e3:.2f} mm).")
-    ratios = []
-    for by_controller in groups.values():
-        if "nmpc-rti" in by_controller and "lmpc-thetaref" in by_controller:
-            ratios.append(np.mean(_metric(by_controller["lmpc-thetaref"], "rms_position_error_m"))
-                          / max(np.mean(_metric(by_controller["nmpc-rti"], "rms_position_error_m")), 1e-12))
-    if ratios:
-        lines.append(f"- Over {len(ratios)} scenario/plant groups, lmpc-thetaref's mean RMS error is "
-                     f"{np.median(ratios):.1f} × nmpc-rti's (median of the ratios; range {min(ratios):.1f} … "
-                     f"{max(ratios):.1f}).")
+    for numerator, denominator in RATIO_PAIRS:
+        ratios = [np.mean(_metric(by[numerator], "rms_position_error_m"))
+                  / max(np.mean(_metric(by[denominator], "rms_position_error_m")), 1e-12)
+                  for by in groups.values() if numerator in by and denominator in by]
+        if ratios:
+            lines.append(f"- Over {len(ratios)} scenario/plant groups, {numerator}'s mean RMS error is "
+                         f"{np.median(ratios):.1f} × {denominator}'s (median of the ratios; range "
+                         f"{min(ratios):.1f} … {max(ratios):.1f}).")
     return "\n".join(lines) + "\n"
 
 

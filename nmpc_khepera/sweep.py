@@ -317,7 +317,7 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
     sections = [f"# {experiment.name}: {experiment.description}\n", "Errors in mm, solve times in µs.\n"]
     for group in experiment.groups:
         members = [r for r in results if r.spec.group == group]
-        folder = directory / group
+        folder = directory / _slug(group)  # groups may read "scenario / plant"
         folder.mkdir()
         for result in members:
             result.trajectory.write_csv(folder / f"{_slug(result.spec.label)}.csv")

@@ -114,7 +114,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_results(tmp_path):
 WITH_TWIN = Experiment(
     name="with_twin",
     description="the small grid plus a seeded twin run",
-    runs=(*SMALL.runs, RunSpec("d s3", "circle", "kanayama", ("plant=khepera", "steps=40"), "g2", seed=3)),
+    runs=(*SMALL.runs, RunSpec("d s3", "circle", "kanayama", ("plant=khepera", "steps=40"), "g3 / twin", seed=3)),
 )
 
 
@@ -159,7 +159,8 @@ def test_dask_bad_address_is_a_clear_error(tmp_path, monkeypatch):
 def test_sweep_with_report_writes_report_md(tmp_path):
     sweep(WITH_TWIN, tmp_path / "out", progress=False, report=True)
     report = (tmp_path / "out" / "report.md").read_text()
-    assert "## g2" in report and "| d | 1 |" in report  # labels "NAME sSEED" group by NAME
+    assert "## g3 / twin" in report and "| d | 1 |" in report  # labels "NAME sSEED" group by NAME
+    assert (tmp_path / "out" / "g3___twin" / "d_s3.csv").is_file()  # a group's folder name is file-safe
     assert (tmp_path / "out" / "report" / "rms_boxplot.png").is_file() and "](report/rms_boxplot.png)" in report
 
 

@@ -9,7 +9,11 @@ every solver runs the same closed loop and reports the per-step solve time
   and loaded in-process;
 * ``rti (Python)``: ``nmpc-rti`` with CasADi's in-process virtual machine;
 * ``rti (C lib)``: ``nmpc-rti`` with the compiled library, from Python;
-* ``rti (C main)``: the generated C ``main`` running the closed loop alone.
+* ``rti (C main)``: the generated C ``main`` running the closed loop alone;
+* ``dyn rti (Python)``, ``dyn rti (C lib)``, ``dyn rti (C main)``: the same for
+  ``nmpc-dyn`` (the dynamic model: five states, exponential-integrator
+  substeps of 20 ms). Its RMS error is on the ideal plant, which has no motor
+  lag: the model's 30 ms lags are then a mismatch.
 
 For the RTI the step time is the feedback phase (what the measurement waits
 for); the preparation phase, which runs while the robot moves, is reported
@@ -62,10 +66,10 @@ def _closed_loop(problem, name: str, params: dict, warmup: int):
     return times, rms, (np.median(preparation[warmup:]) * 1e6 if preparation else None)
 
 
-def _c_main(problem, out: Path) -> tuple[float, float, float]:
+def _c_main(problem, out: Path, name: str = "nmpc-rti") -> tuple[float, float, float]:
     from . import codegen
 
-    codegen.generate_rti_package(problem, make_controller("nmpc-rti").params, out)
+    codegen.generate_rti_package(problem, make_controller(name).params, out)
     result = subprocess.run([str(out / "rti_main")], capture_output=True, text=True, timeout=600)
     found = {m.group(1): (float(m.group(2)), float(m.group(3)))
              for m in re.finditer(r"^(\S[\w+]*)\s+median\s+([\d.]+) us\s+p99\s+([\d.]+) us", result.stdout, re.M)}
@@ -85,6 +89,8 @@ def run_bench(horizons: Sequence[int] = (10, 20, 50), steps: int = 300, warmup: 
             ("sqp-qrqp (C)", "nmpc", {"solver": "sqp-qrqp", "compiled": True}),
             ("rti (Python)", "nmpc-rti", {}),
             ("rti (C lib)", "nmpc-rti", {"compiled": True}),
+            ("dyn rti (Python)", "nmpc-dyn", {}),
+            ("dyn rti (C lib)", "nmpc-dyn", {"compiled": True}),
         ]:
             started = time.perf_counter()
             results[label] = _closed_loop(problem, name, params, warmup)
@@ -94,11 +100,12 @@ def run_bench(horizons: Sequence[int] = (10, 20, 50), steps: int = 300, warmup: 
             median, p99 = _stats(times)
             rows.append(BenchRow(Np, label, median, p99, ipopt_median / median, rms, preparation))
         if c_main:
-            with tempfile.TemporaryDirectory() as folder:
-                median, p99, preparation = _c_main(problem, Path(folder))
-            rms = results["rti (C lib)"][1]  # the same generated code and plant
-            rows.append(BenchRow(Np, "rti (C main)", median, p99, ipopt_median / median, rms, preparation))
-            progress(f"Np={Np} rti (C main): done")
+            for label, name in (("rti", "nmpc-rti"), ("dyn rti", "nmpc-dyn")):
+                with tempfile.TemporaryDirectory() as folder:
+                    median, p99, preparation = _c_main(problem, Path(folder), name)
+                rms = results[f"{label} (C lib)"][1]  # the same generated code and plant
+                rows.append(BenchRow(Np, f"{label} (C main)", median, p99, ipopt_median / median, rms, preparation))
+                progress(f"Np={Np} {label} (C main): done")
     return rows
 
 

@@ -156,7 +156,8 @@ def test_bench_command_small(capsys):
     code, out, err = invoke(capsys, "bench", "--horizons", "4", "--steps", "40", "--no-c-main")
     assert code == 0, err
     rows = [line for line in out.splitlines() if line.startswith("| 4 |")]
-    assert [row.split("|")[2].strip() for row in rows] == ["ipopt", "sqp-qrqp (C)", "rti (Python)", "rti (C lib)"]
+    assert [row.split("|")[2].strip() for row in rows] == ["ipopt", "sqp-qrqp (C)", "rti (Python)", "rti (C lib)",
+                                                          "dyn rti (Python)", "dyn rti (C lib)"]
     code, _, err = invoke(capsys, "bench", "--horizons", "x")
     assert code == 2 and "--horizons" in err
 

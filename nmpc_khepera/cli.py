@@ -7,6 +7,7 @@ no traceback and no output directory.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 
@@ -537,3 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader went away (``nmpc-khepera problems --show x | head``): not an error of ours.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0

@@ -201,9 +201,13 @@ def test_excite_on_the_emulator_then_identify(capsys, in_tmp):
     assert "nmpc-khepera identify ex/excitation.csv" in out
     code, out, err = invoke(capsys, "identify", "ex/excitation.csv")
     assert code == 0, err
-    assert "| right | 0.9" in out
+    assert "| right |" in out and "[" in out  # the table, with its intervals
     folder = in_tmp / "out" / "identify-ex"
     assert {p.name for p in folder.iterdir()} == {"motors.json", "fit.png", "fit.md"}
+    from nmpc_khepera.model import Motors
+
+    fitted = Motors.load(folder / "motors.json")  # real time over a pty: a little timing jitter
+    assert fitted.right.gain == pytest.approx(0.9, rel=0.05) and fitted.left.gain == pytest.approx(1.0, rel=0.05)
     code, _, err = invoke(capsys, "simulate", "sine", "--controller", "lmpc-thetaref", "--plant", "khepera",
                           "--set", "steps=5", "--set", f"twin.motors={folder / 'motors.json'}", "--out", "sim")
     assert code == 0, err

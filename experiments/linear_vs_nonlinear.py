@@ -69,7 +69,7 @@ EXPERIMENT = Experiment(
 REDUCED = Experiment(
     name="linear_vs_nonlinear_reduced",
     description="reduced comparison for the demo: 2 scenarios, ideal plant and 120 ms twin, 3 seeds",
-    runs=grid(controllers=("lmpc-thetaref", "nmpc-rti", "kanayama"),
+    runs=grid(controllers=("lmpc-thetaref", "nmpc-rti", "nmpc-dyn", "kanayama"),
               scenarios=(SCENARIOS[0], SCENARIOS[5]), plants=PLANTS[:2], seeds=(0, 1, 2), duration=8.0),
 )
 

@@ -23,7 +23,7 @@ from .sweep import EXPERIMENTS, Experiment, RunSpec, run_experiment, write_resul
 from .output import atomic_directory
 
 #: The built-in experiments the demo runs after the controller grid.
-DEMO_EXPERIMENTS = ("thesis_mpc", "mpc_mismatch", "thesis_ebcuf", "twin_experiments")
+DEMO_EXPERIMENTS = ("thesis_mpc", "mpc_mismatch", "thesis_ebcuf", "twin_experiments", "wheel_pi_low_speed")
 
 
 def controller_grid() -> Experiment:

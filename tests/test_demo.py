@@ -14,6 +14,7 @@ def test_demo_writes_every_run_and_the_summary(tmp_path, capsys):
         assert f"## {problem.name}" in summary
     assert (out / "sweep-thesis_mpc" / "table5_x_axis" / "errors.png").is_file()
     assert (out / "sweep-mpc_mismatch" / "results.csv").is_file()
+    assert (out / "sweep-wheel_pi_low_speed" / "results.csv").is_file()
     assert (out / "vision" / "thesis-0.png").is_file() and "| blobs |" in summary
     assert (out / "summary.md").read_text() == summary
     assert summary in capsys.readouterr().out

@@ -22,7 +22,7 @@ def test_steps_schedule_spins_in_place_through_every_level():
 def test_chirp_schedule_and_bad_sample_time():
     schedule = make_schedule("chirp", sample_s=0.02, duration_s=10.0)
     assert len(schedule.commands) == 500 and np.max(np.abs(schedule.commands)) == 40
-    with pytest.raises(ProblemError, match=r"sample time: must be in \[0.001, 0.1\] s"):
+    with pytest.raises(ProblemError, match=r"--ts \(the excitation.s sample time\): must be in \[0.001, 0.1\] s"):
         make_schedule("steps", sample_s=0.5)
 
 

@@ -71,7 +71,7 @@ def make_schedule(kind: Excitation | str, sample_s: float = 0.01, duration_s: fl
     """The excitation ``kind`` sampled every ``sample_s`` s (``duration_s`` sets the chirp's length)."""
     kind = Excitation(kind)
     if not 0.001 <= sample_s <= 0.1:
-        raise ProblemError(f"--excite sample time: must be in [0.001, 0.1] s, got {sample_s}")
+        raise ProblemError(f"--ts (the excitation's sample time): must be in [0.001, 0.1] s, got {sample_s}")
     if kind is Excitation.STEPS:
         units = []
         for level, duration in _staircase(+1) + _staircase(-1):

@@ -527,6 +527,8 @@ _COMMANDS = {
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``nmpc-khepera``; returns the exit code."""
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    # SIGTERM (kill, a batch system) takes the same clean way out: workers ended, the robot stopped.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     argv = _join_vector_options(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s: %(message)s")

@@ -93,20 +93,33 @@ def conclusions(groups: dict[str, dict[str, list]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _grid_positions(names: Sequence[str]) -> tuple[dict, int, int]:
+    """Groups named "ROW / COLUMN" on a rows × columns grid; any other names in one column."""
+    parts = [name.split(" / ") for name in names]
+    if all(len(p) == 2 for p in parts):
+        rows, columns = list(dict.fromkeys(p[0] for p in parts)), list(dict.fromkeys(p[1] for p in parts))
+        return {n: (rows.index(p[0]), columns.index(p[1])) for n, p in zip(names, parts)}, len(rows), len(columns)
+    return {n: (i, 0) for i, n in enumerate(names)}, len(names), 1
+
+
 def boxplot(groups: dict[str, dict[str, list]], path: Path) -> Path:
-    """RMS position error per controller and group, over the seeds."""
-    fig, axes = plt.subplots(len(groups), 1, figsize=(8, 2.6 * len(groups)), squeeze=False)
-    for ax, (group, by_controller) in zip(axes[:, 0], groups.items()):
+    """RMS position error per controller, over the seeds: one panel per group (scenario × plant grid)."""
+    positions, n_rows, n_columns = _grid_positions(list(groups))
+    fig, axes = plt.subplots(n_rows, n_columns, figsize=(4.2 * n_columns, 2.7 * n_rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.set_visible(False)
+    for group, by_controller in groups.items():
+        ax = axes[positions[group]]
+        ax.set_visible(True)
         names = list(by_controller)
         ax.boxplot([_metric(by_controller[n], "rms_position_error_m") * 1e3 for n in names])
-        ax.set_xticks(range(1, len(names) + 1), names)
-        ax.set_ylabel("RMS position error [mm]")
-        ax.set_title(group)
+        ax.set_xticks(range(1, len(names) + 1), names, fontsize=7, rotation=45, ha="right")
+        ax.set_ylabel("RMS position error [mm]", fontsize=8)
+        ax.set_title(group, fontsize=9)
         ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
-        ax.tick_params(axis="x", labelrotation=20)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
@@ -127,7 +140,7 @@ def solve_histogram(results, path: Path) -> Path:
     ax.set_ylabel("steps")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title("controller step times")
+    ax.set_title("controller step times (the real-time iterations: their feedback phase)")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

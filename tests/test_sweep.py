@@ -178,3 +178,31 @@ def test_every_packaged_experiment_validates(name):
     from nmpc_khepera.sweep import validate
 
     validate(EXPERIMENTS.load(name))  # every run's problem, overrides and controller
+
+
+def test_sigterm_ends_the_sweep_and_its_workers(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    psutil = pytest.importorskip("psutil")
+    experiment_file = tmp_path / "slow.py"
+    experiment_file.write_text(
+        "from nmpc_khepera.sweep import Experiment, RunSpec\n"
+        "EXPERIMENT = Experiment('slow', 'NMPC runs', tuple(RunSpec(f'r{i}', 'sine', 'nmpc', "
+        "('steps=400', f'x0=0.0{i},0.04,0.7')) for i in range(8)))\n"
+    )
+    process = subprocess.Popen([sys.executable, "-m", "nmpc_khepera", "sweep", str(experiment_file), "--workers", "2",
+                                "--out", str(tmp_path / "a")], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    parent = psutil.Process(process.pid)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(parent.children()) < 2:
+        time.sleep(0.1)
+    workers = parent.children(recursive=True)
+    assert workers
+    time.sleep(1.0)
+    process.terminate()  # SIGTERM
+    assert process.wait(timeout=30) == 130
+    gone, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, [p.pid for p in alive]
+    assert "interrupted" in process.stderr.read().decode()

@@ -23,7 +23,7 @@ from ..errors import ProblemError
 from ..estimation.calibration import Calibration, from_camera_model
 from ..estimation.camera import SyntheticCamera
 from ..estimation.detectors import Measurement, make_detector
-from ..estimation.kalman import PoseEkf
+from ..estimation.kalman import MotorPrediction, PoseEkf
 from ..model import SPEED_UNIT_M_S, UnicycleModel
 from ..problem import Problem
 from .dithering import plan
@@ -135,6 +135,7 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
     ts = problem.dt
     model = UnicycleModel(problem.model.axle_length)
     ekf = PoseEkf(axle_length=problem.model.axle_length)
+    motors = MotorPrediction(problem.model.motors, problem.model.axle_length)  # what the lagging wheels did
     record = RunLog()
     watchdog = Watchdog(link, 2 * ts)
     wheel_pi = WheelPi(problem.wheel_pi) if problem.wheel_pi.enabled else None
@@ -151,7 +152,8 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
             t = k * ts
             z = source.measure()
             applied = model.within_wheel_limit(np.array([command.v, command.omega]), problem.limits.wheel_speed)
-            estimate = ekf.update(t, z, Command(float(applied[0]), float(applied[1])))
+            motion = motors.motion(Command(float(applied[0]), float(applied[1])), ts if k else 0.0)
+            estimate = ekf.update(t, z, motion)
             if estimate is None or estimate.stale:
                 command = Command.stop()
                 log.warning("t=%.2f s: no recent camera measurement; robot stopped", t)

@@ -100,24 +100,41 @@ def test_run_command_needs_a_robot_and_a_sensible_camera(capsys, tmp_path, monke
     assert list(tmp_path.iterdir()) == []
 
 
+class Creeping:
+    """A controller that asks for 1.5 speed units on both wheels, always."""
+
+    name = "creeping"
+
+    def reset(self, problem):
+        pass
+
+    def step(self, t, x_hat, reference):
+        from nmpc_khepera.model import SPEED_UNIT_M_S
+
+        return Command(1.5 * SPEED_UNIT_M_S, 0.0)
+
+
 def test_wheel_pi_inner_loop_on_the_emulator_beats_stiction():
-    """Real time, over the pty: the PI loop reads encoders every 10 ms and reaches the target anyway."""
-    from nmpc_khepera.model import Motors, WheelMotor
+    """Real time, over the pty: the PI loop reads the encoders every 10 ms and realises a speed below break-away."""
+    from nmpc_khepera.model import ENCODER_PULSE_M, SPEED_UNIT_M_S, Motors, WheelMotor
     from nmpc_khepera.problem import apply_overrides
 
-    sticky = Motors(WheelMotor(1.0, 0.03, 1.0, 3.0), WheelMotor(0.9, 0.04, 1.5, 3.5))
-    results = {}
+    # Open loop, even with the dead zone added, 1.5 units needs a command below the break-away threshold.
+    sticky = Motors(WheelMotor(1.0, 0.03, 1.0, 3.0), WheelMotor(0.98, 0.04, 1.5, 3.5))
+    speeds = {}
     for enabled in (False, True):
-        p = apply_overrides(problem(), [f"wheel_pi.enabled={str(enabled).lower()}"])
+        p = apply_overrides(problem(steps=25), [f"wheel_pi.enabled={str(enabled).lower()}"])
         p = dataclasses.replace(p, twin=dataclasses.replace(p.twin, motors=sticky))
         with KheperaEmulator(KheperaTwin(p.twin, seed=1)) as emulator:
             emulator.twin.reset(p.x0)
             link = SerialLink(emulator.port)
-            record = run_realtime(p, make_controller("lmpc-thetameas"), link, SyntheticSource(emulator), emulator,
-                                  progress=False)
-            final = emulator.true_pose()
+            started = time.monotonic()
+            record = run_realtime(p, Creeping(), link, SyntheticSource(emulator), emulator, progress=False)
+            elapsed = time.monotonic() - started
+            travel = emulator.twin.encoders * ENCODER_PULSE_M
             link.close()
-        results[enabled] = np.hypot(final[0] - 0.45, final[1] - 0.45)
+        speeds[enabled] = travel / elapsed / SPEED_UNIT_M_S
         assert record.watchdog_trips <= record.deadline_misses
-    # Open loop the last millimetres need commands below break-away: the robot sticks short of the target.
-    assert results[True] < 0.005 and results[True] < results[False]
+    assert np.all(speeds[False] == 0.0)  # stalled
+    # Within 15 % over 3 s, the first break-away included.
+    assert speeds[True] == pytest.approx([1.5, 1.5], rel=0.15)

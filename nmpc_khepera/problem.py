@@ -176,6 +176,7 @@ class WheelPiSettings:
 
     Used by the twin (``--plant khepera``) and by ``nmpc-khepera run``; off by default.
     Gains act on speeds in units (8 mm/s): ``kp`` is dimensionless, ``ki`` in 1/s.
+    The loop runs every ``period_s`` and at least once per sample.
     """
 
     enabled: bool = False

@@ -61,3 +61,15 @@ def test_anti_windup_recovers_at_once_after_saturation():
 def test_settings_are_checked():
     with pytest.raises(ProblemError, match=r"wheel_pi.period_s: must be in \[0.001, 0.1\]"):
         WheelPiSettings(period_s=1.0)
+
+
+@pytest.mark.parametrize("dt, period", [(0.01, 0.01), (0.015, 0.01), (0.01, 0.02), (0.12, 0.05)])
+def test_pi_follows_the_request_whatever_the_sample_and_period(dt, period):
+    """The speed is measured over the real time since the last read (a sample need not be whole periods)."""
+    twin = KheperaTwin(TwinSettings(), wheel_pi=WheelPiSettings(enabled=True, period_s=period))
+    twin.reset((0.0, 0.0, 0.0))
+    steps = int(round(4.0 / dt))
+    for _ in range(steps):
+        twin.apply(Command(10 * SPEED_UNIT_M_S, 0.0), dt)
+    mean = twin.encoders * ENCODER_PULSE_M / (steps * dt) / SPEED_UNIT_M_S
+    assert mean == pytest.approx([10.0, 10.0], rel=0.01)

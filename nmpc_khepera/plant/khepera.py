@@ -49,6 +49,7 @@ class KheperaTwin:
         self.time = 0.0
         if self.wheel_pi is not None:
             self.wheel_pi.reset(self.read_encoders())
+        self._pi_read_at = 0.0
         self._history = [(0.0, self.state.copy())]
         return self.state.copy()
 
@@ -66,13 +67,13 @@ class KheperaTwin:
     def _apply_with_wheel_pi(self, desired_units, dt: float) -> None:
         """The inner loop: every PI period, read the encoders and send the PI's integer commands."""
         period = self.wheel_pi.settings.period_s
-        remaining, elapsed = dt, period
-        while remaining > 1e-12:
-            duration = min(period, remaining)
+        end = self.time + dt
+        while end - self.time > 1e-12:
+            # The speed is measured over the time since the last read, whatever the sample and period.
+            elapsed = self.time - self._pi_read_at
+            self._pi_read_at = self.time
             left, right = self.wheel_pi.step(desired_units, self.read_encoders(), elapsed)
-            self.run_units(left, right, duration)
-            remaining -= duration
-            elapsed = duration
+            self.run_units(left, right, min(period, end - self.time))
 
     def run_units(self, left: int, right: int, duration: float) -> None:
         """Hold integer wheel commands for ``duration`` seconds (what the serial link does)."""

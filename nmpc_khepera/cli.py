@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="camera source (synthetic needs --emulate); default synthetic")
     runner.add_argument("--calibration", type=Path, help="calibration JSON for a real camera")
     runner.add_argument("--detector", default="blobs", choices=["thesis", "blobs", "aruco"])
-    runner.add_argument("--ts", type=float, help="sample time, s (default: the problem's dt)")
+    runner.add_argument("--ts", type=float, help="sample time, s (default: the problem's dt; 0.01 with --excite)")
     runner.add_argument("--baud", type=int, default=115200, help="serial baud rate (default 115200)")
     runner.add_argument("--dithering", action="store_true", help="two-rate commands within each sample")
 
@@ -380,6 +380,9 @@ def _cmd_excite(args: argparse.Namespace) -> int:
 
     if args.controller is not None:
         raise ProblemError("--excite: drives the motors open loop; leave out --controller")
+    if args.dithering or args.x0 is not None or args.camera != "synthetic":
+        raise ProblemError("--excite: drives the motors open loop with integer commands and no camera; leave out "
+                           "--dithering, --x0 and --camera")
     problem = apply_overrides(load_problem(args.problem, args.problem_dirs), args.overrides)
     if not 1.0 <= args.excite_seconds <= 600.0:
         raise ProblemError(f"--excite-seconds: must be in [1, 600] s, got {args.excite_seconds}")
@@ -424,8 +427,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     with atomic_directory(out) as scratch:
         result.motors.save(scratch / "motors.json")
         plot_fit(log, result, scratch / "fit.png")
-        (scratch / "fit.md").write_text(f"# Motors identified from {args.log}\n\n95 % intervals in brackets.\n\n"
-                                        + result.table())
+        (scratch / "fit.md").write_text(f"# Motors identified from {args.log}\n\nLog: {log.timing()}.\n\n"
+                                        "95 % intervals in brackets.\n\n" + result.table())
+    print(f"log: {log.timing()}")
     print(result.table())
     print(f"load with: --set twin.motors={out / 'motors.json'} (the twin) or --set model.motors=... (nmpc-dyn)")
     print(f"wrote {out}/", file=sys.stderr)

@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import subprocess
 import tempfile
 from pathlib import Path
@@ -164,6 +165,8 @@ def cached_library(key: str, name: str, build: Callable[[], Sequence[ca.Function
     shutil.rmtree(folder, ignore_errors=True)
     folder.parent.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=folder.parent))
+    # Tens of seconds of silence would look like a hang: say what is happening, once per build.
+    print(f"nmpc-khepera: generating and compiling {name} (first use; cached in {folder})", file=sys.stderr)
     try:
         source, _ = generate_c(build(), name, scratch)
         compile_c([source], scratch / library.name)

@@ -296,15 +296,28 @@ class Motors:
 
         from .errors import ProblemError
 
+        expected = (f"motors file {path}: expected {{'left': {{gain, time_constant_s, dead_zone_units, "
+                    f"breakaway_units}}, 'right': {{…}}}} with numbers")
         try:
             data = json.loads(Path(path).read_text())
-            return cls(**{side: WheelMotor(**{k: float(v) for k, v in data[side].items()})
-                          for side in ("left", "right")})
         except OSError as error:
             raise ProblemError(f"motors file {path}: cannot read it ({error.strerror})") from None
-        except (ValueError, KeyError, TypeError) as error:
-            raise ProblemError(f"motors file {path}: expected {{'left': {{gain, time_constant_s, "
-                               f"dead_zone_units, breakaway_units}}, 'right': {{…}}}} ({error})") from None
+        except (ValueError, UnicodeDecodeError) as error:
+            raise ProblemError(f"{expected} ({error})") from None
+        wheels = {}
+        for side in ("left", "right"):
+            fields = data.get(side) if isinstance(data, dict) else None
+            if not isinstance(fields, dict) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in fields.values()):
+                raise ProblemError(f"{expected} (at {side!r})")
+            try:
+                wheels[side] = WheelMotor(**{k: float(v) for k, v in fields.items()})
+            except TypeError as error:
+                raise ProblemError(f"{expected} ({error})") from None
+        try:
+            return cls(**wheels)
+        except ProblemError as error:
+            raise ProblemError(f"motors file {path}: {error}") from None
 
 
 def wheel_step(gain, time_constant, dead_zone, threshold, speed, units, h) -> tuple[ca.SX, ca.SX]:

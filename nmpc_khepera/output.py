@@ -49,8 +49,11 @@ def atomic_directory(target: Path) -> Iterator[Path]:
     for folder in reversed([parent, *parent.parents]):
         if not folder.exists():
             created.append(folder)
-    parent.mkdir(parents=True, exist_ok=True)
-    scratch = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        scratch = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    except OSError as error:
+        raise ProblemError(f"--out: cannot create {target}: {error.strerror}") from None
     os.chmod(scratch, 0o777 & ~_umask())  # mkdtemp makes it private; results are for everyone
     try:
         yield scratch

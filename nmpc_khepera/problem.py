@@ -410,7 +410,13 @@ def _apply_tree(obj: Any, tree: Mapping[str, Any], prefix: str) -> Any:
             changes[name] = Motors.load(sub)  # a whole parameter file
         else:
             changes[name] = _coerce(key, hints[name], sub)
-    return dataclasses.replace(obj, **changes)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ProblemError as error:
+        # Motors name their fields "motors.<side>.<field>": say whose motors (twin. or model.).
+        if isinstance(obj, Motors) and str(error).startswith("motors."):
+            raise ProblemError(prefix + str(error)[len("motors."):]) from None
+        raise
 
 
 def apply_overrides(problem: Problem, assignments: Iterable[str]) -> Problem:
@@ -440,10 +446,13 @@ def apply_overrides(problem: Problem, assignments: Iterable[str]) -> Problem:
             raise UnknownNameError(f"--set: {head!r} needs a sub-key, e.g. {head}.<name>; see problems --show")
         node = tree
         parts = key.split(".")
-        for part in parts[:-1]:
+        for depth, part in enumerate(parts[:-1]):
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
-                raise ProblemError(f"--set: {key!r} conflicts with another assignment")
+                whole = ".".join(parts[: depth + 1])
+                raise ProblemError(f"--set: {key!r} conflicts with {whole!r}, also set: give the whole or its fields")
+        if isinstance(node.get(parts[-1]), dict):
+            raise ProblemError(f"--set: {key!r} conflicts with its fields, also set: give the whole or its fields")
         node[parts[-1]] = text
     if {"name", "description", "tuning"} & set(tree):
         raise UnknownNameError("--set: 'name', 'description' and 'tuning' cannot be overridden")

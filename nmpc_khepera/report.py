@@ -77,10 +77,16 @@ def conclusions(groups: dict[str, dict[str, list]]) -> str:
     """A short paragraph, every number computed from the runs."""
     lines = []
     for group, by_controller in groups.items():
-        means = {name: float(np.mean(_metric(runs, "rms_position_error_m"))) for name, runs in by_controller.items()}
+        errors = {name: _metric(runs, "rms_position_error_m") for name, runs in by_controller.items()}
+        means = {name: float(np.mean(values)) for name, values in errors.items()}
+        spread = {name: float(np.std(values, ddof=1)) if len(values) > 1 else 0.0 for name, values in errors.items()}
         best = min(means, key=means.get)
         worst = max(means, key=means.get)
-        lines.append(f"- {group}: lowest mean RMS error {best} ({means[best] * 1e3:.2f} mm), highest {worst} "
+        # Runners-up closer to the best than either's standard deviation over the seeds are not beaten.
+        tied = [name for name in sorted(means, key=means.get) if name != best
+                and means[name] - means[best] <= max(spread[name], spread[best])]
+        tie = (f", tied within one standard deviation with {', '.join(tied)}" if tied else "")
+        lines.append(f"- {group}: lowest mean RMS error {best} ({means[best] * 1e3:.2f} mm){tie}; highest {worst} "
                      f"({means[worst] * 1e3:.2f} mm).")
     for numerator, denominator in RATIO_PAIRS:
         ratios = [np.mean(_metric(by[numerator], "rms_position_error_m"))

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -33,10 +35,28 @@ def test_log_round_trip_and_errors(tmp_path):
     again = ExcitationLog.read_csv(tmp_path / "log.csv")
     assert np.allclose(again.t, log.t) and np.array_equal(again.encoders, log.encoders)
     (tmp_path / "bad.csv").write_text("t,x\n1,2\n")
-    with pytest.raises(ProblemError, match="expected the columns t_s,command_left"):
+    with pytest.raises(ProblemError, match="expected the columns t_s,t_command_s,command_left"):
         ExcitationLog.read_csv(tmp_path / "bad.csv")
     with pytest.raises(ProblemError, match="cannot read"):
         ExcitationLog.read_csv(tmp_path / "none.csv")
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "needle"),
+    [
+        (lambda log: log.commands.__setitem__(slice(None), 0), "command_left is never non-zero"),
+        (lambda log: log.commands.__imul__(1000), "commands must be in [−127, 127] units"),
+        (lambda log: log.encoders.__setitem__((5, 0), np.nan), "every value must be finite"),
+        (lambda log: log.commands.__setitem__((5, 0), 2.5), "command_left and command_right must be integers"),
+        (lambda log: log.t_command.__setitem__(5, log.t[7]), "t_command_s must lie between"),
+    ],
+)
+def test_corrupted_logs_are_refused_with_the_column_named(tmp_path, corrupt, needle):
+    twin = KheperaTwin(TwinSettings(), seed=0)
+    log = excite_twin(twin, make_schedule("chirp", duration_s=1.0))
+    corrupt(log)
+    with pytest.raises(ProblemError, match=re.escape(needle)):
+        log.check()
 
 
 def test_excitation_over_the_emulated_serial_link_follows_the_twin():

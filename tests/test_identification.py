@@ -65,6 +65,43 @@ def test_the_identified_file_drives_the_twin_like_the_truth(steps_fit, tmp_path)
     assert np.linalg.norm(runs[0][:2] - runs[1][:2]) < 0.01 * np.linalg.norm(runs[0][:2])
 
 
+@pytest.mark.parametrize("corrupt", ["milliseconds", "flipped encoder"])
+def test_logs_that_do_not_behave_like_a_motor_end_on_a_bound_and_are_refused(steps_fit, corrupt):
+    import dataclasses
+
+    from nmpc_khepera.errors import ProblemError
+
+    log, _ = steps_fit
+    if corrupt == "milliseconds":
+        bad = dataclasses.replace(log, t=log.t * 1e3, t_command=log.t_command * 1e3)
+    else:
+        bad = dataclasses.replace(log, encoders=log.encoders * np.array([1, -1]))
+    with pytest.raises(ProblemError, match="fit ended on a bound"):
+        identify(bad)
+
+
+def test_a_command_delay_in_the_log_is_modelled(steps_fit):
+    """Commands that reach the robot 2 ms after the encoder read: identified without bias once logged."""
+    twin = KheperaTwin(TwinSettings(motors=TRUTH, encoder_sigma_pulses=0.5), seed=3)
+    schedule = make_schedule("steps", duration_s=20.0)
+    times, sent, commands, counts = [], [], [], []
+    for k, (left, right) in enumerate([*schedule.commands, (0, 0)]):
+        times.append(twin.time)
+        counts.append(twin.read_encoders())
+        twin.run_units(*twin.commanded, 0.002)  # the old command until the new one arrives
+        sent.append(twin.time)
+        commands.append((left, right))
+        twin.run_units(int(left), int(right), schedule.sample_s - 0.002)
+    from nmpc_khepera.hardware.excitation import ExcitationLog
+
+    log = ExcitationLog(np.array(times), np.array(sent), np.array(commands, float), np.array(counts, float))
+    result = identify(log)
+    for side in ("left", "right"):
+        true, fitted = getattr(TRUTH, side), getattr(result, side).motor
+        assert fitted.time_constant_s == pytest.approx(true.time_constant_s, rel=0.02)
+        assert fitted.gain == pytest.approx(true.gain, rel=0.01)
+
+
 def test_fit_plot(steps_fit, tmp_path):
     log, result = steps_fit
     path = plot_fit(log, result, tmp_path / "fit.png")

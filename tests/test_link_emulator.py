@@ -60,3 +60,22 @@ def test_a_disconnected_robot_is_a_clear_error():
         SerialLink("/nonexistent/tty")
     with pytest.raises(LinkError, match="--baud"):
         SerialLink("/dev/null", baudrate=300)
+
+
+def test_a_write_timeout_is_retried_like_a_missing_reply():
+    import serial
+
+    with KheperaEmulator(KheperaTwin(EXACT)) as emulator:
+        link = SerialLink(emulator.port, timeout=0.2)
+        real_write, calls = link._serial.write, []
+
+        def flaky_write(data):
+            calls.append(data)
+            if len(calls) == 1:
+                raise serial.SerialTimeoutException("Write timeout")
+            return real_write(data)
+
+        link._serial.write = flaky_write
+        assert link.version() == (5, 2)
+        assert link.timeouts == 1 and len(calls) == 2
+        link.close()

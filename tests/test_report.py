@@ -30,3 +30,19 @@ def test_report_cells_all_come_from_the_runs(tmp_path):
     cells = [c.strip() for line in rows for c in line.strip("|").split("|")[2:]]
     assert len(cells) == 2 * 8
     assert all(re.fullmatch(r"[-\d.]+( ± [-\d.]+)?|∞|[-\d.]+ \(\d+ ∞\)", c) for c in cells)
+
+
+def test_conclusions_call_a_tie_within_one_standard_deviation():
+    from types import SimpleNamespace
+
+    from nmpc_khepera.report import conclusions
+
+    def runs(*errors_mm):
+        return [SimpleNamespace(metrics={"rms_position_error_m": e * 1e-3}) for e in errors_mm]
+
+    groups = {"g / p": {"a": runs(1.0, 1.5, 0.5), "b": runs(1.2, 1.25, 1.15), "c": runs(5.0, 5.1, 4.9)}}
+    line = conclusions(groups).splitlines()[0]
+    assert line == ("- g / p: lowest mean RMS error a (1.00 mm), tied within one standard deviation with b; "
+                    "highest c (5.00 mm).")
+    groups = {"g / p": {"a": runs(1.0, 1.01, 0.99), "b": runs(1.2, 1.21, 1.19)}}
+    assert "tied" not in conclusions(groups)

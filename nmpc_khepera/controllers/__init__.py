@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
-from ..errors import UnknownNameError
+from ..errors import ProblemError, UnknownNameError
 from ..problem import Problem, apply_overrides
 from .base import Controller
 from .linear_mpc import LinearMpc
@@ -39,12 +39,16 @@ class ControllerSpec:
         user's own ``--set`` overrides: the controller's own horizon and
         weights, where the problem's (the thesis's linear-MPC tuning) do not
         fit it.
+    fixed : tuple of str
+        Preset parameters that define the name: setting them otherwise is an
+        error (``nmpc-dyn`` with ``controller.model=kinematic`` would be ``nmpc-rti``).
     """
 
     cls: type[Controller]
     summary: str
     preset: Mapping[str, Any] = field(default_factory=dict)
     problem_defaults: Callable[[Problem, Mapping[str, str]], tuple[str, ...]] = lambda problem, user: ()
+    fixed: tuple[str, ...] = ()
 
 
 #: The nonlinear MPCs' look-ahead, s, and their finest prediction step, s.
@@ -90,7 +94,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton, condensed)",
                                problem_defaults=nmpc_defaults),
     "nmpc-dyn": ControllerSpec(RealTimeIteration, "RTI on the dynamic model: wheel lags, dry friction, motor commands "
-                               "(model.motors)", {"model": "dynamic"}, problem_defaults=nmpc_defaults),
+                               "(model.motors)", {"model": "dynamic"}, problem_defaults=nmpc_defaults,
+                               fixed=("model",)),
     "ebcuf-a": ControllerSpec(Ebcuf, "EBCUF case A: v and ω from flatness, x and y measured (§4.4.1)", {"case": "a"}),
     "ebcuf-b": ControllerSpec(Ebcuf, "EBCUF case B: v from flatness, ω = Kp·(θ̂ − θ) (§4.4.2)", {"case": "b"}),
     "ebcuf-c": ControllerSpec(Ebcuf, "EBCUF case C: flat ω plus Kp·(θ̂ − θ) (§4.4.3, eq. 69)", {"case": "c"}),
@@ -136,7 +141,11 @@ def checked_controller(problem: Problem, name: str) -> Controller:
 def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Controller:
     """Build the controller registered as ``name`` with its ``controller.<param>`` settings."""
     spec = lookup(name)
-    return spec.cls({**spec.preset, **(params or {})}, name=name)
+    params = dict(params or {})
+    for key in spec.fixed:
+        if key in params and str(params[key]) != str(spec.preset[key]):
+            raise ProblemError(f"controller.{key}: {name} is defined by {key}={spec.preset[key]}, got {params[key]!r}")
+    return spec.cls({**spec.preset, **params}, name=name)
 
 
 __all__ = ["CONTROLLERS", "Controller", "ControllerSpec", "checked_controller", "configure", "lookup", "make_controller"]

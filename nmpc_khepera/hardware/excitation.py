@@ -10,9 +10,10 @@ sample's command goes out; the log is what ``nmpc-khepera identify`` fits.
   first forwards, then backwards.
 * ``chirp`` (20 s): 40 sin(φ(t)) units with the frequency swept from 0.2 to 4 Hz.
 
-The log (CSV): ``t_s`` (when the encoders were read and the command sent),
-``command_left``, ``command_right`` (units, held until the next row),
-``encoder_left``, ``encoder_right`` (pulses).
+The log (CSV): ``t_s`` (when the encoders were read), ``t_command_s`` (when
+the row's command reached the robot, a serial exchange later), ``command_left``,
+``command_right`` (integer units, held until the next row's command),
+``encoder_left``, ``encoder_right`` (pulses, read at ``t_s``).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from ..model import MAX_WHEEL_UNITS
 
 log = logging.getLogger(__name__)
 
-COLUMNS = ("t_s", "command_left", "command_right", "encoder_left", "encoder_right")
+COLUMNS = ("t_s", "t_command_s", "command_left", "command_right", "encoder_left", "encoder_right")
 
 
 class Excitation(enum.Enum):
@@ -89,9 +90,13 @@ def make_schedule(kind: Excitation | str, sample_s: float = 0.01, duration_s: fl
 
 @dataclass
 class ExcitationLog:
-    """Times (N,), commands (N, 2) held from each time to the next, encoder counts (N, 2) read at each time."""
+    """Encoder read times t (N,), command times (N,), commands (N, 2) and encoder counts (N, 2) read at t.
+
+    Row n's command is applied from ``t_command[n]`` (≥ t[n]) to ``t_command[n + 1]``.
+    """
 
     t: np.ndarray
+    t_command: np.ndarray
     commands: np.ndarray
     encoders: np.ndarray
 
@@ -100,8 +105,8 @@ class ExcitationLog:
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(COLUMNS)
-            for t, (ul, ur), (el, er) in zip(self.t, self.commands, self.encoders):
-                writer.writerow([f"{t:.6f}", int(ul), int(ur), int(el), int(er)])
+            for t, tc, (ul, ur), (el, er) in zip(self.t, self.t_command, self.commands, self.encoders):
+                writer.writerow([f"{t:.6f}", f"{tc:.6f}", int(ul), int(ur), int(el), int(er)])
 
     @classmethod
     def read_csv(cls, path) -> "ExcitationLog":
@@ -110,8 +115,8 @@ class ExcitationLog:
         try:
             with open(path, newline="") as handle:
                 rows = list(csv.reader(handle))
-        except OSError as error:
-            raise ProblemError(f"LOG: cannot read {path} ({error.strerror})") from None
+        except (OSError, UnicodeDecodeError) as error:
+            raise ProblemError(f"LOG: cannot read {path} ({getattr(error, 'strerror', None) or error})") from None
         if not rows or tuple(c.strip() for c in rows[0]) != COLUMNS:
             raise ProblemError(f"LOG {path}: expected the columns {','.join(COLUMNS)} (from run --excite)")
         try:
@@ -120,9 +125,35 @@ class ExcitationLog:
             raise ProblemError(f"LOG {path}: a value is not a number ({error})") from None
         if data.ndim != 2 or data.shape[0] < 20 or data.shape[1] != len(COLUMNS):
             raise ProblemError(f"LOG {path}: expected at least 20 rows of {len(COLUMNS)} numbers")
-        if not np.all(np.diff(data[:, 0]) > 0):
-            raise ProblemError(f"LOG {path}: t_s must increase strictly")
-        return cls(data[:, 0], data[:, 1:3], data[:, 3:5])
+        log = cls(data[:, 0], data[:, 1], data[:, 2:4], data[:, 4:6])
+        log.check(str(path))
+        return log
+
+    def check(self, name: str = "LOG") -> None:
+        """Raise a ProblemError naming the column when the log cannot come from a Khepera excitation."""
+        values = np.column_stack([self.t, self.t_command, self.commands, self.encoders])
+        if not np.all(np.isfinite(values)):
+            raise ProblemError(f"LOG {name}: every value must be finite")
+        if not np.all(np.diff(self.t) > 0):
+            raise ProblemError(f"LOG {name}: t_s must increase strictly")
+        if not (np.all(self.t_command >= self.t) and np.all(self.t_command[:-1] < self.t[1:])):
+            raise ProblemError(f"LOG {name}: t_command_s must lie between its row's t_s and the next row's")
+        for label, column in (("command", self.commands), ("encoder", self.encoders)):
+            if not np.all(column == np.round(column)):
+                raise ProblemError(f"LOG {name}: {label}_left and {label}_right must be integers")
+        if np.max(np.abs(self.commands)) > MAX_WHEEL_UNITS:
+            raise ProblemError(f"LOG {name}: commands must be in [−{MAX_WHEEL_UNITS}, {MAX_WHEEL_UNITS}] units, "
+                               f"got {np.max(np.abs(self.commands)):g}")
+        for index, side in enumerate(("left", "right")):
+            if not np.any(self.commands[:, index] != 0):
+                raise ProblemError(f"LOG {name}: command_{side} is never non-zero: nothing to identify")
+
+    def timing(self) -> str:
+        """One line on the log's sampling, which real-time logs make irregular."""
+        intervals = np.diff(self.t) * 1e3
+        return (f"{len(self.t)} samples over {self.t[-1] - self.t[0]:.1f} s; interval median "
+                f"{np.median(intervals):.1f} ms, longest {intervals.max():.1f} ms; command delay median "
+                f"{np.median(self.t_command - self.t) * 1e3:.2f} ms")
 
 
 def excite_twin(twin, schedule: Schedule) -> ExcitationLog:
@@ -136,7 +167,8 @@ def excite_twin(twin, schedule: Schedule) -> ExcitationLog:
     times.append(len(schedule.commands) * schedule.sample_s)
     encoders.append(twin.read_encoders())
     commands.append((0, 0))
-    return ExcitationLog(np.array(times), np.array(commands, float), np.array(encoders, float))
+    # In simulated time a command acts the moment the encoders are read.
+    return ExcitationLog(np.array(times), np.array(times), np.array(commands, float), np.array(encoders, float))
 
 
 def excite_link(link, schedule: Schedule, progress: bool = True) -> ExcitationLog:
@@ -144,7 +176,7 @@ def excite_link(link, schedule: Schedule, progress: bool = True) -> ExcitationLo
 
     The robot is stopped at the end and on every way out (errors, Ctrl-C).
     """
-    times, commands, encoders = [], [], []
+    times, sent, commands, encoders = [], [], [], []
     link.set_position(0, 0)
     started = time.monotonic()
     try:
@@ -155,7 +187,10 @@ def excite_link(link, schedule: Schedule, progress: bool = True) -> ExcitationLo
                 time.sleep(delay)
             encoders.append(link.read_position())
             times.append(time.monotonic() - started)  # the counts are those of this moment (the reply)
+            asked = time.monotonic() - started
             link.set_speed(int(left), int(right))
+            # The robot switches when the command arrives: half-way through the exchange.
+            sent.append((asked + time.monotonic() - started) / 2)
             commands.append((left, right))
             if progress and sys.stderr.isatty() and k % 50 == 0:
                 sys.stderr.write(f"\rexcitation {times[-1]:5.1f} / {schedule.duration_s:.1f} s")
@@ -163,4 +198,4 @@ def excite_link(link, schedule: Schedule, progress: bool = True) -> ExcitationLo
         link.stop()
         if progress and sys.stderr.isatty():
             sys.stderr.write("\n")
-    return ExcitationLog(np.array(times), np.array(commands, float), np.array(encoders, float))
+    return ExcitationLog(np.array(times), np.array(sent), np.array(commands, float), np.array(encoders, float))

@@ -65,6 +65,12 @@ class SerialLink:
                     self._serial.reset_input_buffer()
                     self._serial.write(command)
                     line = self._serial.read_until(b"\n", MAX_LINE + 2)
+                except serial.SerialTimeoutException:
+                    # pyserial also reports a write that went out but took its process past the timeout
+                    # (a busy host): the commands are idempotent, so retry like a missing reply.
+                    self.timeouts += 1
+                    log.warning("%s: write timeout on %s (attempt %d)", self.port, letter.value, attempt + 1)
+                    continue
                 except _PORT_ERRORS as exc:
                     raise LinkError(f"serial: {self.port}: {exc}") from None
                 if not line:

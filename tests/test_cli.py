@@ -211,6 +211,8 @@ def test_excite_on_the_emulator_then_identify(capsys, in_tmp):
     code, _, err = invoke(capsys, "simulate", "sine", "--controller", "lmpc-thetaref", "--plant", "khepera",
                           "--set", "steps=5", "--set", f"twin.motors={folder / 'motors.json'}", "--out", "sim")
     assert code == 0, err
+    code, _, err = invoke(capsys, "identify", "ex/excitation.csv", "--out", "/proc/nmpc-khepera-test")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--out: cannot create" in err, err
 
 
 @pytest.mark.parametrize(

@@ -185,8 +185,10 @@ def excite_link(link, schedule: Schedule, progress: bool = True) -> ExcitationLo
             delay = tick - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            asked = time.monotonic() - started
             encoders.append(link.read_position())
-            times.append(time.monotonic() - started)  # the counts are those of this moment (the reply)
+            # The robot samples its counters when the request arrives: half-way through the exchange.
+            times.append((asked + time.monotonic() - started) / 2)
             asked = time.monotonic() - started
             link.set_speed(int(left), int(right))
             # The robot switches when the command arrives: half-way through the exchange.

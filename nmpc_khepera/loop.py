@@ -79,7 +79,8 @@ def simulate(problem: Problem, controller: Controller, plant, progress: Progress
     state = plant.reset(problem.x0)
     # With a camera (the twin), the controller sees the EKF's estimate of the measurements, not the truth.
     estimator = PoseEkf(camera_filter_settings(problem), problem.model.axle_length) if measuring else None
-    motors = MotorPrediction(problem.model.motors, problem.model.axle_length) if measuring else None
+    motors = (MotorPrediction(problem.model.motors, problem.model.axle_length, problem.wheel_pi.enabled)
+              if measuring else None)
     model = UnicycleModel(problem.model.axle_length)
     measured = np.full((steps + 1, 3), np.nan) if measuring else None
     estimated = np.full((steps + 1, 3), np.nan) if measuring else None

@@ -111,3 +111,13 @@ def test_motor_prediction_is_the_lagging_wheels_mean_motion():
     assert first.omega == pytest.approx(0.0, abs=1e-12)
     later = [prediction.motion(Command(0.1, 0.0), 0.12).v for _ in range(20)][-1]
     assert later == pytest.approx(0.1, rel=1e-6)  # settled: the command itself
+
+
+def test_with_wheel_pi_loops_the_predicted_motion_is_the_request():
+    from nmpc_khepera.estimation.kalman import MotorPrediction
+    from nmpc_khepera.model import Motors, WheelMotor
+
+    prediction = MotorPrediction(Motors(WheelMotor(time_constant_s=0.1), WheelMotor(time_constant_s=0.1)),
+                                 wheel_pi=True)
+    motion = prediction.motion(Command(0.1, 0.5), 0.12)
+    assert (motion.v, motion.omega) == (0.1, 0.5)

@@ -145,17 +145,24 @@ class MotorPrediction:
     sample), and a filter that believes the command gates good frames out.
     ``motion(command, dt)`` returns the (v, ω) that covers the same wheel
     travel as the motors' exact step (:class:`~nmpc_khepera.model.DynamicModel`).
+    Wheel PI loops make the wheels follow the request instead (``wheel_pi=True``).
     """
 
-    def __init__(self, motors: Motors, axle_length: float = AXLE_LENGTH_M) -> None:
+    def __init__(self, motors: Motors, axle_length: float = AXLE_LENGTH_M, wheel_pi: bool = False) -> None:
         self._model = UnicycleModel(axle_length)
         self._steps = FastFunction(DynamicModel(motors, axle_length).wheel_steps)
         self.wheels = np.zeros(2)
+        self.wheel_pi = wheel_pi
 
     def motion(self, command: Command, dt: float) -> Command:
-        """The mean (v, ω) over ``dt`` s of the wheels under ``command``; advances the wheel speeds."""
+        """The mean (v, ω) over ``dt`` s of the wheels under ``command``; advances the wheel speeds.
+
+        With the wheel PI loops closed (``wheel_pi``) the wheels follow the request: it is the motion.
+        """
         if dt <= 0:
             return Command.stop()
+        if self.wheel_pi:
+            return Command(command.v, command.omega)
         units = self._model.wheel_speeds(command.v, command.omega)[0] / SPEED_UNIT_M_S
         wheels, travel = self._steps(self.wheels, units, dt)
         self.wheels = wheels.copy()

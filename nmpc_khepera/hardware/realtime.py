@@ -135,7 +135,8 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
     ts = problem.dt
     model = UnicycleModel(problem.model.axle_length)
     ekf = PoseEkf(axle_length=problem.model.axle_length)
-    motors = MotorPrediction(problem.model.motors, problem.model.axle_length)  # what the lagging wheels did
+    # What the wheels did: the motors' lag, or the request when the wheel PI loops close them.
+    motors = MotorPrediction(problem.model.motors, problem.model.axle_length, problem.wheel_pi.enabled)
     record = RunLog()
     watchdog = Watchdog(link, 2 * ts)
     wheel_pi = WheelPi(problem.wheel_pi) if problem.wheel_pi.enabled else None

@@ -7,6 +7,7 @@ no traceback and no output directory.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -372,11 +373,35 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_excite(args: argparse.Namespace) -> int:
+@contextlib.contextmanager
+def _robot_link(args: argparse.Namespace, problem: Problem, x0=None):
+    """``(link, emulator)``: the serial link to the robot (``--port``) or to an emulated one (``--emulate``,
+    placed at ``x0``; the emulator is None otherwise). Both are closed on the way out."""
     from .hardware.emulator import KheperaEmulator
-    from .hardware.excitation import excite_link, make_schedule
-    from .hardware.link import LinkError, SerialLink
+    from .hardware.link import SerialLink
     from .plant.khepera import KheperaTwin
+
+    emulator = KheperaEmulator(KheperaTwin(problem.twin, problem.model.axle_length, args.seed), seed=args.seed) \
+        if args.emulate else None
+    try:
+        if emulator is not None:
+            if x0 is not None:
+                emulator.twin.reset(x0)
+            emulator.start()
+            print(f"emulated Khepera on {emulator.port}", file=sys.stderr)
+        link = SerialLink(emulator.port if emulator else args.port, args.baud)
+        try:
+            yield link, emulator
+        finally:
+            link.close()
+    finally:
+        if emulator is not None:
+            emulator.close()
+
+
+def _cmd_excite(args: argparse.Namespace) -> int:
+    from .hardware.excitation import excite_link, make_schedule
+    from .hardware.link import LinkError
 
     if args.controller is not None:
         raise ProblemError("--excite: drives the motors open loop; leave out --controller")
@@ -389,24 +414,13 @@ def _cmd_excite(args: argparse.Namespace) -> int:
     schedule = make_schedule(args.excite, args.ts if args.ts is not None else 0.01, args.excite_seconds)
     out = args.out or Path("out") / f"excite-{args.excite}"
     check_output(out)
-    emulator = KheperaEmulator(KheperaTwin(problem.twin, problem.model.axle_length, args.seed), seed=args.seed) \
-        if args.emulate else None
-    try:
-        if emulator is not None:
-            emulator.start()
-            print(f"emulated Khepera on {emulator.port}", file=sys.stderr)
-        link = SerialLink(emulator.port if emulator else args.port, args.baud)
+    with _robot_link(args, problem) as (link, _):
         try:
             print(f"excitation {args.excite}: {schedule.duration_s:.1f} s, spinning in place", file=sys.stderr)
             log = excite_link(link, schedule)
         except LinkError as exc:
             print(f"{PROG}: error: {exc}; the excitation stopped and the robot with it", file=sys.stderr)
             return 1
-        finally:
-            link.close()
-    finally:
-        if emulator is not None:
-            emulator.close()
     with atomic_directory(out) as scratch:
         log.write_csv(scratch / "excitation.csv")
     print(f"identify with: nmpc-khepera identify {out / 'excitation.csv'}")
@@ -438,10 +452,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .estimation.calibration import Calibration
-    from .hardware.emulator import KheperaEmulator
-    from .hardware.link import LinkError, SerialLink
+    from .hardware.link import LinkError
     from .hardware.realtime import CaptureSource, SyntheticSource, run_realtime, write_log
-    from .plant.khepera import KheperaTwin
 
     if args.excite is not None:
         return _cmd_excite(args)
@@ -456,30 +468,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
                            "camera index or video file with --calibration")
     out = args.out or Path("out") / f"run-{problem.name}-{args.controller}"
     check_output(out)
-    emulator = KheperaEmulator(KheperaTwin(problem.twin, problem.model.axle_length, args.seed), seed=args.seed) \
-        if args.emulate else None
-    try:
-        if emulator is not None:
-            emulator.twin.reset(problem.x0)
-            emulator.start()
-            print(f"emulated Khepera on {emulator.port}", file=sys.stderr)
+    with _robot_link(args, problem, problem.x0) as (link, emulator):
         if args.camera == "synthetic":
             source = SyntheticSource(emulator, args.detector, args.seed)
         else:
             if args.calibration is None:
                 raise ProblemError("--calibration: a real camera needs a calibration file (nmpc-khepera calibrate)")
             source = CaptureSource(args.camera, Calibration.load(args.calibration), args.detector)
-        link = SerialLink(emulator.port if emulator else args.port, args.baud)
         try:
             record = run_realtime(problem, controller, link, source, emulator, args.dithering)
         except LinkError as exc:
             print(f"{PROG}: error: {exc}; the loop stopped", file=sys.stderr)
             return 1
-        finally:
-            link.close()
-    finally:
-        if emulator is not None:
-            emulator.close()
     with atomic_directory(out) as scratch:
         write_log(record, scratch / "trajectory.csv")
         summary = {"deadline_misses": record.deadline_misses, "watchdog_trips": record.watchdog_trips,

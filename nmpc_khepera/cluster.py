@@ -37,11 +37,12 @@ def require_distributed():
     return distributed
 
 
-def check_address(address: str) -> None:
-    """Raise a ProblemError unless Dask is installed and ``address`` is ``"local"`` or looks like HOST:PORT."""
-    require_distributed()
+def check_address(address: str):
+    """The ``distributed`` module; a ProblemError unless ``address`` is ``"local"`` or looks like HOST:PORT."""
+    distributed = require_distributed()
     if address != LOCAL and ":" not in address:
         raise ProblemError(f"--dask: expected 'local' or a scheduler address like tcp://HOST:8786, got {address!r}")
+    return distributed
 
 
 @contextlib.contextmanager
@@ -55,8 +56,7 @@ def dask_client(address: str, workers: int = 1) -> Iterator:
     workers : int
         Worker processes of the local cluster (ignored for an existing cluster).
     """
-    distributed = require_distributed()
-    check_address(address)
+    distributed = check_address(address)
     if workers < 1:
         raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
     # Dask logs every worker's start at INFO on its own logger; show that only with --verbose.

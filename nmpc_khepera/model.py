@@ -365,11 +365,14 @@ def _parameters(motor: WheelMotor) -> tuple[float, float, float, float]:
     return motor.gain, motor.time_constant_s, motor.dead_zone_units, motor.threshold_units
 
 
+def smooth_drive(motor: WheelMotor, speed: ca.SX, units: ca.SX) -> ca.SX:
+    """The speed the lag pulls towards in the optimisation model: k·s·(u − d·tanh(V/ε)), smooth dry friction."""
+    return motor.gain * SPEED_UNIT_M_S * (units - motor.dead_zone_units * ca.tanh(speed / FRICTION_SMOOTHING_M_S))
+
+
 def wheel_rhs(motor: WheelMotor, speed: ca.SX, units: ca.SX) -> ca.SX:
-    """V̇ of the optimisation model: the lag with the smooth dry friction k·s·d·tanh(V/ε), no stiction."""
-    s = SPEED_UNIT_M_S
-    drive = motor.gain * s * (units - motor.dead_zone_units * ca.tanh(speed / FRICTION_SMOOTHING_M_S))
-    return (drive - speed) / motor.time_constant_s
+    """V̇ of the optimisation model: the lag towards :func:`smooth_drive`, no stiction."""
+    return (smooth_drive(motor, speed, units) - speed) / motor.time_constant_s
 
 
 @dataclass(frozen=True)
@@ -430,13 +433,12 @@ class DynamicModel:
         the arc of the wheels' mean speeds over the substep. Unlike RK4 it is
         stable for any step, however short the motors' time constant.
         """
-        s = SPEED_UNIT_M_S
         step = h / substeps
         pose, wheels = z[:NX], [z[3], z[4]]
         for _ in range(substeps):
             travel = []
             for i, motor in enumerate((self.motors.left, self.motors.right)):
-                target = motor.gain * s * (u[i] - motor.dead_zone_units * ca.tanh(wheels[i] / FRICTION_SMOOTHING_M_S))
+                target = smooth_drive(motor, wheels[i], u[i])
                 decay = np.exp(-step / motor.time_constant_s)
                 travel.append(target * step + (wheels[i] - target) * motor.time_constant_s * (1 - decay))
                 wheels[i] = target + (wheels[i] - target) * decay

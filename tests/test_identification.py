@@ -11,6 +11,14 @@ from nmpc_khepera.problem import TwinSettings
 TRUTH = Motors(WheelMotor(1.0, 0.03, 1.5, 3.2), WheelMotor(0.92, 0.045, 2.0, 2.6))
 
 
+def assert_gains_and_lags(result, rel_gain: float, rel_lag: float) -> None:
+    """Both wheels' fitted k and τ against the truth."""
+    for side in ("left", "right"):
+        true, fitted = getattr(TRUTH, side), getattr(result, side).motor
+        assert fitted.gain == pytest.approx(true.gain, rel=rel_gain), side
+        assert fitted.time_constant_s == pytest.approx(true.time_constant_s, rel=rel_lag), side
+
+
 @pytest.fixture(scope="module")
 def steps_fit():
     twin = KheperaTwin(TwinSettings(motors=TRUTH, encoder_sigma_pulses=0.5), seed=3)
@@ -22,10 +30,9 @@ def test_a_20_s_step_log_recovers_the_twin_motors(steps_fit):
     log, result = steps_fit
     assert log.t[-1] == pytest.approx(20.0)
     assert np.all(log.encoders == np.floor(log.encoders))  # quantised counts
+    assert_gains_and_lags(result, 0.05, 0.05)
     for side in ("left", "right"):
         true, fitted = getattr(TRUTH, side), getattr(result, side).motor
-        assert fitted.gain == pytest.approx(true.gain, rel=0.05)
-        assert fitted.time_constant_s == pytest.approx(true.time_constant_s, rel=0.05)
         assert abs(fitted.dead_zone_units - true.dead_zone_units) < 1.0
         assert abs(fitted.breakaway_units - true.breakaway_units) < 1.0
 
@@ -46,10 +53,7 @@ def test_intervals_contain_the_truth_and_the_residual_is_the_noise(steps_fit):
 def test_chirp_excitation_identifies_gains_and_lags():
     twin = KheperaTwin(TwinSettings(motors=TRUTH, encoder_sigma_pulses=0.5), seed=5)
     result = identify(excite_twin(twin, make_schedule("chirp", duration_s=10.0)))
-    for side in ("left", "right"):
-        true, fitted = getattr(TRUTH, side), getattr(result, side).motor
-        assert fitted.gain == pytest.approx(true.gain, rel=0.05)
-        assert fitted.time_constant_s == pytest.approx(true.time_constant_s, rel=0.05)
+    assert_gains_and_lags(result, 0.05, 0.05)
 
 
 def test_the_identified_file_drives_the_twin_like_the_truth(steps_fit, tmp_path):
@@ -96,10 +100,7 @@ def test_a_command_delay_in_the_log_is_modelled(steps_fit):
 
     log = ExcitationLog(np.array(times), np.array(sent), np.array(commands, float), np.array(counts, float))
     result = identify(log)
-    for side in ("left", "right"):
-        true, fitted = getattr(TRUTH, side), getattr(result, side).motor
-        assert fitted.time_constant_s == pytest.approx(true.time_constant_s, rel=0.02)
-        assert fitted.gain == pytest.approx(true.gain, rel=0.01)
+    assert_gains_and_lags(result, 0.01, 0.02)
 
 
 def test_fit_plot(steps_fit, tmp_path):

@@ -40,9 +40,9 @@ def test_pi_corrects_gain_and_dead_zone_above_break_away():
 
 def test_speed_measurement_is_pulses_per_10_ms():
     pi = WheelPi(WheelPiSettings(enabled=True))
-    pi.reset((0, 0))
-    assert pi.measured_units((10, -25), 0.01) == pytest.approx([10.0, -25.0])
-    assert pi.measured_units((30, -25), 0.02) == pytest.approx([10.0, 0.0])
+    pi.reset((0, 0), now=0.0)
+    assert pi.measured_units((10, -25), 0.01) == pytest.approx([10.0, -25.0])  # 10 ms since the reset
+    assert pi.measured_units((30, -25), 0.03) == pytest.approx([10.0, 0.0])  # 20 ms since the last read
 
 
 def test_anti_windup_recovers_at_once_after_saturation():

@@ -120,10 +120,7 @@ def _inner_pi_loop(link, wheel_pi: WheelPi, desired_units, until: float, watchdo
     period = wheel_pi.settings.period_s
     while True:
         now = time.monotonic()
-        encoders = link.read_position()
-        elapsed = now - wheel_pi.last_read if wheel_pi.last_read is not None else 0.0
-        wheel_pi.last_read = now
-        _send(link, *wheel_pi.step(desired_units, encoders, elapsed), watchdog)
+        _send(link, *wheel_pi.step(desired_units, link.read_position(), now), watchdog)
         if now + 1.5 * period > until:
             return
         time.sleep(max(now + period - time.monotonic(), 0.0))
@@ -141,8 +138,7 @@ def run_realtime(problem: Problem, controller: Controller, link, source, emulato
     watchdog = Watchdog(link, 2 * ts)
     wheel_pi = WheelPi(problem.wheel_pi) if problem.wheel_pi.enabled else None
     if wheel_pi is not None:
-        wheel_pi.reset(link.read_position())
-        wheel_pi.last_read = time.monotonic()
+        wheel_pi.reset(link.read_position(), time.monotonic())
     controller.reset(problem)
     reference = problem.reference
     command = Command.stop()

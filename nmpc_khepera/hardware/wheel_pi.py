@@ -24,36 +24,42 @@ from .dithering import quantise
 
 
 class WheelPi:
-    """Both wheels' PI loops; ``step(desired_units, encoders, dt)`` returns the integer commands."""
+    """Both wheels' PI loops; ``step(desired_units, encoders, now)`` returns the integer commands.
+
+    ``now`` is the time of the encoder read on any one clock (simulated or wall): the speed is
+    measured over the time since the previous read, whatever the sample and the period.
+    """
 
     def __init__(self, settings: WheelPiSettings) -> None:
         self.settings = settings
         self.reset()
 
-    def reset(self, encoders=None) -> None:
-        """Zero the integrators; ``encoders`` are the counts the first period starts from."""
+    def reset(self, encoders=None, now: float = 0.0) -> None:
+        """Zero the integrators; ``encoders`` are the counts, read at ``now``, the first period starts from."""
         self.integral = np.zeros(2)
         self._last = None if encoders is None else np.asarray(encoders, dtype=float).copy()
-        self.last_read: float | None = None  # wall-clock time of the last read, for the real-time loop
+        self._last_time = now
 
-    def measured_units(self, encoders, dt: float) -> np.ndarray:
-        """Each wheel's speed over the last period, in units (0 on the first call)."""
+    def measured_units(self, encoders, now: float) -> np.ndarray:
+        """Each wheel's speed since the previous read, in units (0 on the first call)."""
         encoders = np.asarray(encoders, dtype=float)
-        if self._last is None or dt <= 0:
+        elapsed = now - self._last_time
+        if self._last is None or elapsed <= 0:
             speed = np.zeros(2)
         else:
-            speed = (encoders - self._last) * ENCODER_PULSE_M / dt / SPEED_UNIT_M_S
-        self._last = encoders.copy()
+            speed = (encoders - self._last) * ENCODER_PULSE_M / elapsed / SPEED_UNIT_M_S
+        self._last, self._last_time = encoders.copy(), now
         return speed
 
-    def step(self, desired_units, encoders, dt: float) -> tuple[int, int]:
-        """The commands for the next period from the desired speeds (units) and the encoder counts now."""
+    def step(self, desired_units, encoders, now: float) -> tuple[int, int]:
+        """The commands for the next period from the desired speeds (units) and the encoder counts read at ``now``."""
         s = self.settings
         desired = np.asarray(desired_units, dtype=float)
-        error = desired - self.measured_units(encoders, dt)
+        elapsed = max(now - self._last_time, 0.0)
+        error = desired - self.measured_units(encoders, now)
         raw = desired + s.kp * error + self.integral
         saturated = (np.abs(raw) >= MAX_WHEEL_UNITS) & (np.sign(raw) == np.sign(error))
-        self.integral = np.where(saturated, self.integral, self.integral + s.ki * error * dt)
+        self.integral = np.where(saturated, self.integral, self.integral + s.ki * error * elapsed)
         self.integral = np.clip(self.integral, -MAX_WHEEL_UNITS, MAX_WHEEL_UNITS)
         # A wheel asked to stand still is left alone: no integrator creep at zero.
         self.integral[desired == 0] = 0.0

@@ -48,8 +48,7 @@ class KheperaTwin:
         self.commanded = (0, 0)
         self.time = 0.0
         if self.wheel_pi is not None:
-            self.wheel_pi.reset(self.read_encoders())
-        self._pi_read_at = 0.0
+            self.wheel_pi.reset(self.read_encoders(), self.time)
         self._history = [(0.0, self.state.copy())]
         return self.state.copy()
 
@@ -69,10 +68,7 @@ class KheperaTwin:
         period = self.wheel_pi.settings.period_s
         end = self.time + dt
         while end - self.time > 1e-12:
-            # The speed is measured over the time since the last read, whatever the sample and period.
-            elapsed = self.time - self._pi_read_at
-            self._pi_read_at = self.time
-            left, right = self.wheel_pi.step(desired_units, self.read_encoders(), elapsed)
+            left, right = self.wheel_pi.step(desired_units, self.read_encoders(), self.time)
             self.run_units(left, right, min(period, end - self.time))
 
     def run_units(self, left: int, right: int, duration: float) -> None:

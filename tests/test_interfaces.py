@@ -74,15 +74,16 @@ def test_rti_feedback_does_no_preparation():
     problem = configure(load_problem("sine"), "nmpc-rti", ["horizon.Np=5", "horizon.Nc=4"])
     controller = make_controller("nmpc-rti")
     controller.reset(problem)
-    calls = []
-    prepare = controller._prepare
-    controller._prepare = lambda *args: calls.append(1) or prepare(*args)
+    calls: list[str] = []
+    linearise, prepare_next = controller._linearise, controller._prepare_next
+    controller._linearise = lambda *args: calls.append("first") or linearise(*args)
+    controller._prepare_next = lambda *args: calls.append("next") or prepare_next(*args)
     poses = _poses(problem, 4)
     controller.feedback(0.0, poses[0], problem.reference)
-    assert len(calls) == 1  # the first sample has nothing prepared: it prepares around the measurement
+    assert calls == ["first"]  # the first sample has nothing prepared: it prepares around the measurement
     for k in range(1, 4):
         controller.prepare(k * problem.dt)
-        assert len(calls) == k + 1
+        assert calls == ["first"] + ["next"] * k  # one generated call: shift, preview, linearise
         command = controller.feedback(k * problem.dt, poses[k], problem.reference)
         assert len(calls) == k + 1 and command.info.status.value == "ok"  # the feedback only multiplies
     assert len(controller.preparation_times) == 4

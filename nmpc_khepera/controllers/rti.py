@@ -4,23 +4,34 @@ The OCP is the one of :mod:`.ocp`. Each sample is split in two (Diehl's
 real-time iteration):
 
 *Preparation* (:meth:`RealTimeIteration.prepare`, before the next
-measurement, right after a command is sent):
-shift the last solution by one loop step, linearise the multiple-shooting
-dynamics and the residuals around it (A_j, B_j, gaps d_j, Jacobians of the
-residuals), condense the deviations onto the inputs,
-
-    δX = Γ δx₀ + Φ δU + c,    r ≈ a + M δx₀ + N δU,
-
-and factorise the Gauss–Newton Hessian H = NᵀN: it returns K₀ = H⁻¹Nᵀa and
-K_G = H⁻¹NᵀM, with H, g₀ = Nᵀa and G = NᵀM for the constrained case.
+measurement, right after a command is sent): shift the last solution by one
+loop step, sample the reference over the horizon, linearise the
+multiple-shooting dynamics and the residuals around the shifted plan, and
+factorise the Gauss–Newton QP. That is one generated function,
+``rti_prepare(w, p) -> (data, w̄)``; from Python it is one call with the
+reference sampled inside CasADi (:func:`parameters_function`).
 
 *Feedback* (:meth:`RealTimeIteration.feedback`, when x̂ arrives):
-δx₀ = x̂ − X̄₀, δU = −(K₀ + K_G δx₀): a matrix–vector product
-(``rti_feedback``). Only if that violates a wheel bound is the dense QP
-min ½ δUᵀHδU + (g₀ + G δx₀)ᵀ δU s.t. the bounds solved with DAQP
-(``rti_feedback_qp``).
+``rti_feedback(data, w̄, x̂) -> (w, violated)``, the unconstrained step from
+δx₀ = x̂ − X̄₀; only if it violates a wheel bound is the bounded QP solved with
+DAQP (``rti_feedback_qp``).
 
-Both phases are single CasADi functions, so the controller can
+Two factorisations (``controller.structure``):
+
+* ``riccati`` (default, :mod:`.riccati`): the stage-wise Riccati recursion;
+  the backward pass in the preparation, the forward pass δu_j = K_j δz_j + k_j
+  in the feedback. Its work and its generated code grow linearly in Np.
+* ``condensed`` (:func:`condensed_functions`): the deviations condensed onto
+  the inputs,
+
+      δX = Γ δx₀ + Φ δU + c,    r ≈ a + M δx₀ + N δU,
+
+  and H = NᵀN factorised with LDLᵀ: K₀ = H⁻¹Nᵀa and K_G = H⁻¹NᵀM, so the
+  feedback is δU = −(K₀ + K_G δx₀). Fastest at small Np; its work grows
+  with Np³.
+
+Both give the same step (tests: to 1e-8 in closed loop, bounds active or not).
+The phases are CasADi functions, so the controller can
 :meth:`~RealTimeIteration.export` them to :mod:`nmpc_khepera.codegen` for C;
 ``controller.compiled=true`` loads the compiled library.
 """
@@ -29,8 +40,10 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import enum
 import functools
 import time
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -41,8 +54,9 @@ from ..fastcall import FastFunction
 from ..problem import Problem
 from ..references import Reference
 from . import rti_main
-from .nmpc import PredictiveBase
-from .ocp import TrackingOcp
+from .nmpc import NmpcParams, Plan, PredictiveBase
+from .ocp import OcpLayout, TrackingOcp
+from .riccati import structured_functions
 
 #: Largest Np whose Gauss–Newton products are generated element by element (see rti_functions).
 EXPAND_PRODUCTS_UP_TO = 30
@@ -65,13 +79,33 @@ def _qp_step(H, g, W, lower, upper, du_free, limit):
     return du, ca.logic_and(finite, excess <= 1e-6 * limit)
 
 
-def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Function, int]:
-    """Generate the preparation and feedback functions of the OCP.
+class Structure(enum.Enum):
+    """How the RTI factorises its Gauss–Newton QP (``controller.structure``)."""
+
+    RICCATI = "riccati"  # stage-wise Riccati recursion: linear in Np
+    CONDENSED = "condensed"  # dense condensing onto the inputs: Np³
+
+
+@dataclass(frozen=True)
+class RtiParams(NmpcParams):
+    """``controller.<param>`` settings of ``nmpc-rti`` and ``nmpc-dyn``: the NMPC's, and the QP's structure.
+
+    Parameters
+    ----------
+    structure : Structure
+        ``riccati`` (default; work linear in Np) or ``condensed``.
+    """
+
+    structure: Structure = Structure.RICCATI
+
+
+def condensed_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Function, int]:
+    """The condensed RTI's linearisation and feedback functions.
 
     Returns
     -------
-    prepare : casadi.Function
-        ``prepare(w̄, p) -> data`` (w̄: the shifted guess; p: parameters with
+    linearise : casadi.Function
+        ``linearise(w̄, p) -> data`` (w̄: the shifted guess; p: parameters with
         x̂ ignored), data packed in one vector.
     feedback : casadi.Function
         ``feedback(data, w̄, x̂) -> (w, violated)``: the unconstrained step, and
@@ -134,7 +168,7 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Functi
     K = ca.solve(H_, ca.horzcat(g0_, G_), "ldl")
     packed = [ca.vec(K), ca.vec(H_), g0_, ca.vec(G_), ca.vec(Gamma_), ca.vec(Phi_), c_, wheels_]
     sizes = [n_u * (1 + nx), n_u * n_u, n_u, n_u * nx, n_x * nx, n_x * n_u, n_x, n_u]
-    prepare = ca.Function("rti_prepare", [w_mx, p_mx], [ca.densify(ca.vertcat(*packed))], ["w_bar", "p"],
+    prepare = ca.Function("rti_linearise", [w_mx, p_mx], [ca.densify(ca.vertcat(*packed))], ["w_bar", "p"],
                           ["data"])
     n_data = int(sum(sizes))
 
@@ -176,29 +210,90 @@ def rti_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Functi
     return prepare, feedback, feedback_qp, n_data
 
 
+def shift_matrix(layout: OcpLayout, h: float, dt: float) -> ca.DM:
+    """The (sparse) matrix S of the warm-start shift by one loop step: w̄ = S w, as :meth:`.nmpc.Plan.shifted` does."""
+    columns = []
+    for k in range(layout.n_w):
+        X, U = layout.split(np.eye(layout.n_w)[k])
+        columns.append(layout.join(*Plan(0.0, X, U, h).shifted(dt)))
+    return ca.sparsify(ca.DM(np.column_stack(columns)))
+
+
+def parameters_function(problem: Problem, ocp: TrackingOcp, reference: Reference) -> ca.Function:
+    """``rti_parameters(t, x, u_prev) -> p``: the OCP's parameters at time t, the reference sampled in CasADi."""
+    layout, h = ocp.layout, problem.prediction_dt
+    t, x, u_prev = ca.SX.sym("t"), ca.SX.sym("x", ocp.nx), ca.SX.sym("u_prev", ocp.nu)
+    samples = [reference.function(t + h * j) for j in range(layout.Np + 1)]
+    poses = ca.vertcat(*[s[:3] for s in samples])
+    inputs = ca.vertcat(*[ocp.model.input_reference(s[3:5]) for s in samples[:-1]])
+    return ca.Function("rti_parameters", [t, x, u_prev], [ca.densify(ca.vertcat(x, poses, inputs, u_prev))],
+                       ["t", "x", "u_prev"], ["p"])
+
+
+def rti_functions(problem: Problem, ocp: TrackingOcp, params: RtiParams) -> tuple[list[ca.Function], int]:
+    """The RTI's four functions and the length of their packed data.
+
+    ``rti_linearise(w̄, p) -> data`` (around a given guess: the first sample),
+    ``rti_prepare(w, p) -> (data, w̄)`` (the last solution shifted by one loop
+    step, then linearised), ``rti_feedback`` and ``rti_feedback_qp``.
+    """
+    if params.structure is Structure.RICCATI:
+        linearise, feedback, feedback_qp, n_data = structured_functions(problem, ocp, params.terminal_weight)
+    else:
+        linearise, feedback, feedback_qp, n_data = condensed_functions(ocp)
+    w, p = ca.MX.sym("w", ocp.layout.n_w), ca.MX.sym("p", ocp.n_p)
+    w_bar = ca.mtimes(shift_matrix(ocp.layout, problem.prediction_dt, problem.dt), w)
+    prepare = ca.Function("rti_prepare", [w, p], [linearise(w_bar, p), ca.densify(w_bar)], ["w", "p"],
+                          ["data", "w_bar"])
+    return [linearise, prepare, feedback, feedback_qp], n_data
+
+
 class RealTimeIteration(PredictiveBase):
     """Gauss–Newton real-time iteration on the NMPC's OCP: ``feedback`` steps, ``prepare`` linearises."""
 
     name = "nmpc-rti"
+    Params = RtiParams
 
     def reset(self, problem: Problem) -> None:
         """Build the RTI's functions (or load the compiled library) and clear the plan."""
         super().reset(problem)
         if self.params.compiled:
-            prepare, feedback, feedback_qp = codegen.load(self.export(problem))
+            linearise, prepare, feedback, feedback_qp = codegen.load(self.export(problem))
         else:
-            prepare, feedback, feedback_qp, _ = rti_functions(self.ocp)
-        self._prepare, self._feedback = FastFunction(prepare), FastFunction(feedback)
+            (linearise, prepare, feedback, feedback_qp), _ = rti_functions(problem, self.ocp, self.params)
+        self._linearise, self._feedback = FastFunction(linearise), FastFunction(feedback)
         self._feedback_qp = FastFunction(feedback_qp)
+        # The steady state's one call: shift, reference preview (in CasADi) and linearisation.
+        w, t, u_prev = ca.MX.sym("w", self.ocp.layout.n_w), ca.MX.sym("t"), ca.MX.sym("u_prev", self.ocp.nu)
+        p = parameters_function(problem, self.ocp, problem.reference)(t, ca.MX.zeros(self.ocp.nx), u_prev)
+        data, w_bar = prepare(w, p)
+        self._prepare_next = FastFunction(ca.Function("rti_prepare_next", [w, t, u_prev], [data, w_bar]))
+        # The generated shift moves the plan by one loop step, and keeps it inside the horizon.
+        self._shift_within_plan = problem.dt < self._Np * self._h - 1e-12
+        self._u_index = self.ocp.layout.input_index(0)
         self._data: np.ndarray | None = None
         self._w_bar: np.ndarray | None = None
         self._t_prepared: float | None = None
-        # What the last feedback leaves the next preparation: (x̂, reference); None once prepared.
-        self._pending: tuple[np.ndarray, Reference] | None = None
+        # What the last feedback leaves the next preparation: (x̂, reference, whether it was accepted).
+        self._pending: tuple[np.ndarray, Reference, bool] | None = None
         self.preparation_times: list[float] = []  # s, one per preparation phase
 
+    # The accepted solution is kept as the decision vector; the Plan (for the fallback) is built only when asked.
+    @property
+    def plan(self) -> Plan | None:
+        """The last accepted solution as a :class:`~.nmpc.Plan`, or None."""
+        if self._solution is None:
+            return None
+        X, U = self.ocp.layout.split(self._solution)
+        return Plan(self._solution_t, X, U, self._h)
+
+    @plan.setter
+    def plan(self, value: Plan | None) -> None:
+        self._solution = None if value is None else self.ocp.layout.join(value.X, value.U)
+        self._solution_t = 0.0 if value is None else value.t
+
     def export(self, problem: Problem) -> codegen.Export:
-        """The library (``rti_prepare``, ``rti_feedback``, ``rti_feedback_qp``) and the C ``main`` of its package."""
+        """The library (``rti_linearise``, ``rti_prepare``, ``rti_feedback``, ``rti_feedback_qp``) and C ``main``."""
         plain = dataclasses.replace(self.params, compiled=False)
         # The first guess of main.c is the Python controller's: a plain copy, reset without its functions.
         guide = copy.copy(self)
@@ -207,46 +302,58 @@ class RealTimeIteration(PredictiveBase):
         ocp = guide.ocp
 
         @functools.cache
-        def functions() -> tuple[ca.Function, ca.Function, ca.Function, int]:
-            return rti_functions(ocp)
+        def functions() -> tuple[list[ca.Function], int]:
+            return rti_functions(problem, ocp, plain)
 
         def main() -> str:
             poses, inputs = guide.preview(0.0, problem.reference)
             x0 = guide.full_state(np.asarray(problem.x0))
             X0, U0 = guide.initial_guess(0.0, x0, poses, inputs)
-            return rti_main.main_source(self.name, problem, ocp, functions()[3], x0, ocp.layout.join(X0, U0))
+            return rti_main.main_source(self.name, problem, ocp, functions()[1], x0, ocp.layout.join(X0, U0))
 
         return codegen.Export(
             library="nmpc_rti", kind="nmpc-rti", problem=problem, params=plain,
             readme=lambda files: rti_main.readme(self.name, problem, files),
-            functions=lambda: functions()[:3], loads=("rti_prepare", "rti_feedback", "rti_feedback_qp"),
-            package_functions=lambda: rti_main.support_functions(problem, ocp),
+            functions=lambda: functions()[0], loads=("rti_linearise", "rti_prepare", "rti_feedback", "rti_feedback_qp"),
+            package_functions=lambda: rti_main.support_functions(
+                problem, ocp, parameters_function(problem, ocp, problem.reference)),
             main=codegen.MainProgram(main, "rti_main"),
         )
 
     def _prepare_for(self, t: float, x_guess: np.ndarray, reference: Reference) -> None:
-        """Preparation phase for the sample at time t."""
+        """Preparation for the sample at time t around a guess built in Python (first sample, after a fallback)."""
         started = time.perf_counter()
         poses, inputs = self.preview(t, reference)
         X, U = self.initial_guess(t, x_guess, poses, inputs)
         self._w_bar = self.ocp.layout.join(X, U)
         p = self.ocp.parameters(x_guess, poses, inputs, self._u_prev)
-        self._data = self._prepare(self._w_bar, p)[0].copy()
+        self._data = self._linearise(self._w_bar, p)[0].copy()
         self._t_prepared = t
         self.preparation_times.append(time.perf_counter() - started)
 
     def prepare(self, t_next: float) -> None:
-        """Linearise, condense and factorise around the plan for the sample at ``t_next``.
+        """Shift, linearise and factorise around the plan for the sample at ``t_next``.
 
-        Only after a feedback that ran the law: after a fallback the next
-        feedback prepares around its own measurement, as on the first sample.
+        Only after a feedback that ran the law. After an accepted step, one
+        generated call (``rti_prepare``) does it all, when the loop's step is
+        the one it was generated for and the reference is the problem's;
+        otherwise (after a fallback, another reference) the guess is built in
+        Python, as on the first sample.
         """
         if self._pending is None:
             return
-        x_hat, reference = self._pending
+        x_hat, reference, accepted = self._pending
         self._pending = None
+        started = time.perf_counter()
+        if (accepted and self._shift_within_plan and abs(t_next - self._solution_t - self.problem.dt) < 1e-9
+                and (reference is self.problem.reference or reference == self.problem.reference)):
+            data, w_bar = self._prepare_next(self._solution, t_next, self._u_prev)
+            self._data, self._w_bar, self._t_prepared = data.copy(), w_bar.copy(), t_next
+            self.preparation_times.append(time.perf_counter() - started)
+            return
         # Predicted from the plan: the measurement is not known yet.
-        x_guess = self.plan.shifted(t_next)[0][0] if self.plan is not None else x_hat
+        plan = self.plan
+        x_guess = plan.shifted(t_next)[0][0] if plan is not None else x_hat
         self._prepare_for(t_next, x_guess, reference)
 
     def _step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
@@ -261,12 +368,11 @@ class RealTimeIteration(PredictiveBase):
             w, qp_ok = self._feedback_qp(self._data, self._w_bar, x_hat)
             ok = bool(qp_ok[0])
         feedback_time = time.perf_counter() - started
-        w = w.copy()
-        if not ok or not np.all(np.isfinite(w)):
-            command = self.fallback(t, Status.FALLBACK, 1, started)
+        accepted = ok and bool(np.isfinite(w).all())
+        if accepted:
+            self._solution, self._solution_t = w.copy(), t
+            command = self._send(self._within_limits(w[self._u_index]), Status.OK, 1, feedback_time)
         else:
-            X, U = self.ocp.layout.split(w)
-            X[0] = x_hat
-            command = self.accept(t, X, U, 1, started, feedback_time)
-        self._pending = (x_hat, reference)
+            command = self.fallback(t, Status.FALLBACK, 1, started)
+        self._pending = (x_hat, reference, accepted)
         return command

@@ -17,36 +17,19 @@ import numpy as np
 from ..codegen import casadi_paths
 from ..model import SPEED_UNIT_M_S, Discretisation, DynamicModel, UnicycleModel
 from ..problem import Problem
-from .nmpc import Plan
 from .ocp import ModelKind, TrackingOcp
 
 
-def support_functions(problem: Problem, ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """The C ``main``'s helpers: ``rti_parameters(t, x, u_prev)``, ``rti_shift(w)``, ``plant_step(x, u)``."""
-    layout, h, dt = ocp.layout, problem.prediction_dt, problem.dt
-    t, x, u_prev = ca.SX.sym("t"), ca.SX.sym("x", ocp.nx), ca.SX.sym("u_prev", ocp.nu)
-    samples = [problem.reference.function(t + h * j) for j in range(layout.Np + 1)]
-    poses = ca.vertcat(*[s[:3] for s in samples])
-    inputs = ca.vertcat(*[ocp.model.input_reference(s[3:5]) for s in samples[:-1]])
-    parameters = ca.Function("rti_parameters", [t, x, u_prev], [ca.densify(ca.vertcat(x, poses, inputs, u_prev))],
-                             ["t", "x", "u_prev"], ["p"])
-    # The warm-start shift by one loop step is linear in w: build its matrix from Plan.shifted.
-    columns = []
-    for k in range(layout.n_w):
-        X, U = layout.split(np.eye(layout.n_w)[k])
-        columns.append(layout.join(*Plan(0.0, X, U, h).shifted(dt)))
-    w = ca.SX.sym("w", layout.n_w)
-    shift = ca.Function("rti_shift", [w], [ca.densify(ca.mtimes(ca.DM(np.column_stack(columns)), w))], ["w"],
-                        ["w_shifted"])
-    u = ca.SX.sym("u", ocp.nu)
+def support_functions(problem: Problem, ocp: TrackingOcp, parameters: ca.Function) -> tuple[ca.Function, ca.Function]:
+    """The C ``main``'s helpers: ``parameters`` (``rti_parameters(t, x, u_prev) -> p``) and ``plant_step(x, u)``."""
+    dt = problem.dt
+    x, u = ca.SX.sym("x", ocp.nx), ca.SX.sym("u", ocp.nu)
     if ocp.model.kind is ModelKind.KINEMATIC:
         x_next = UnicycleModel(problem.model.axle_length).step(Discretisation.ARCS)(x, u, dt)
     else:  # the motors' exact hybrid step, the twin's ground truth (with the controller's motor parameters)
         x_next = DynamicModel(problem.model.motors, problem.model.axle_length).truth_step(x, u / SPEED_UNIT_M_S, dt)[0]
     plant = ca.Function("plant_step", [x, u], [ca.densify(x_next)], ["x", "u"], ["x_next"])
-    return parameters, shift, plant
-
-
+    return parameters, plant
 
 
 _MAIN_C = r"""/* Closed-loop real-time iteration against the generated plant: timings of each phase.
@@ -90,16 +73,17 @@ static void report(const char* what, double* samples, int n) {{
 int main(void) {{
   static casadi_real x[N_X], u[2], p[N_P], data[N_DATA], w_bar[N_W], w[N_W], viol, ok, x_next[N_X], t_now;
   static double t_feedback[STEPS], t_prepare[STEPS], t_total[STEPS];
-  call_t prepare, feedback, feedback_qp, parameters, shift, plant;
-  SETUP(rti_prepare, prepare); SETUP(rti_feedback, feedback); SETUP(rti_feedback_qp, feedback_qp);
-  SETUP(rti_parameters, parameters); SETUP(rti_shift, shift); SETUP(plant_step, plant);
+  call_t linearise, prepare, feedback, feedback_qp, parameters, plant;
+  SETUP(rti_linearise, linearise); SETUP(rti_prepare, prepare); SETUP(rti_feedback, feedback);
+  SETUP(rti_feedback_qp, feedback_qp); SETUP(rti_parameters, parameters); SETUP(plant_step, plant);
   memcpy(x, X0, sizeof x); memcpy(w_bar, W0, sizeof w_bar); u[0] = u[1] = 0;
   int qp_steps = 0, failures = 0;
   t_now = 0;
   parameters.arg[0] = &t_now; parameters.arg[1] = x; parameters.arg[2] = u; parameters.res[0] = p;
   rti_parameters(parameters.arg, parameters.res, parameters.iw, parameters.w, parameters.mem);
-  prepare.arg[0] = w_bar; prepare.arg[1] = p; prepare.res[0] = data;
-  rti_prepare(prepare.arg, prepare.res, prepare.iw, prepare.w, prepare.mem);
+  linearise.arg[0] = w_bar; linearise.arg[1] = p; linearise.res[0] = data;  /* the first guess, as it is */
+  rti_linearise(linearise.arg, linearise.res, linearise.iw, linearise.w, linearise.mem);
+  prepare.arg[0] = w; prepare.arg[1] = p; prepare.res[0] = data; prepare.res[1] = w_bar;
   for (int k = 0; k < STEPS; ++k) {{
     double start = now();
     feedback.arg[0] = data; feedback.arg[1] = w_bar; feedback.arg[2] = x; feedback.res[0] = w; feedback.res[1] = &viol;
@@ -117,11 +101,10 @@ int main(void) {{
     plant_step(plant.arg, plant.res, plant.iw, plant.w, plant.mem);
     memcpy(x, x_next, sizeof x);
     double prepared_from = now();
-    shift.arg[0] = w; shift.res[0] = w_bar;
-    rti_shift(shift.arg, shift.res, shift.iw, shift.w, shift.mem);
     t_now = (k + 1) * DT;
-    parameters.arg[1] = w_bar;  /* the predicted state: x is not known before the next sample */
+    parameters.arg[1] = w;  /* its state is ignored: x is not known before the next sample */
     rti_parameters(parameters.arg, parameters.res, parameters.iw, parameters.w, parameters.mem);
+    /* One call: the solution shifted by DT, linearised and factorised for the next sample. */
     rti_prepare(prepare.arg, prepare.res, prepare.iw, prepare.w, prepare.mem);
     double done = now();
     t_feedback[k] = fed - start; t_prepare[k] = done - prepared_from; t_total[k] = t_feedback[k] + t_prepare[k];
@@ -163,8 +146,9 @@ function `f` has CasADi's C API: call `f_incref()`, size the work arrays with
 `f_work(&n_arg, &n_res, &n_iw, &n_w)`, take a memory slot with `mem = f_checkout()`, then
 `f(arg, res, iw, w, mem)` with `arg`/`res` arrays of pointers to dense column-major inputs and
 outputs, and `f_release(mem)`, `f_decref()` at the end. `main.c` shows the whole cycle:
-`rti_feedback` (then `rti_feedback_qp` if it reports a violated wheel bound) when the measurement
-arrives, then `rti_shift`, `rti_parameters` and `rti_prepare` for the next sample.
+`rti_linearise` around the first guess, then per sample `rti_feedback` (then `rti_feedback_qp` if it
+reports a violated wheel bound) when the measurement arrives, and `rti_parameters` (the reference over
+the horizon) and `rti_prepare` (shift the solution, linearise, factorise) for the next sample.
 """
 
 

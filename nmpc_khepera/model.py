@@ -194,9 +194,12 @@ class UnicycleModel:
 
     def within_wheel_limit(self, u: np.ndarray, limit: float) -> np.ndarray:
         """(v, ω) with each wheel speed clipped to ±limit: a guard against solver tolerances."""
-        wheels = self.wheel_matrix @ np.asarray(u, dtype=float)
-        if np.all(np.abs(wheels) <= limit):
-            return np.asarray(u, dtype=float)
+        v, omega = float(u[0]), float(u[1])
+        half_axle = self.axle_length / 2
+        # Plain floats: the loop's hot path (a numpy round trip costs tens of µs here).
+        if abs(v - half_axle * omega) <= limit and abs(v + half_axle * omega) <= limit:
+            return np.array([v, omega])
+        wheels = self.wheel_matrix @ np.array([v, omega])
         return np.linalg.solve(self.wheel_matrix, np.clip(wheels, -limit, limit))
 
     def wheel_speeds(self, v, omega) -> np.ndarray:

@@ -1,8 +1,10 @@
+from functools import partial
+
 import numpy as np
 import pytest
 
 from nmpc_khepera.command import Command
-from nmpc_khepera.estimation.kalman import KalmanSettings, LinearKf, PoseEkf, heading_continuity
+from nmpc_khepera.estimation.kalman import KalmanSettings, LinearKf, PoseEkf, ekf_functions, heading_continuity
 from nmpc_khepera.model import wrap_angle
 from nmpc_khepera.plant import IdealPlant
 
@@ -192,7 +194,10 @@ def test_a_60_ms_old_measurement_fused_at_its_capture_time_beats_fusing_it_as_no
     assert at_capture.too_old == 0
 
 
-@pytest.mark.parametrize("make", [PoseEkf, LinearKf])
+ReferenceEkf = partial(PoseEkf, generated=False)
+
+
+@pytest.mark.parametrize("make", [PoseEkf, ReferenceEkf, LinearKf], ids=["generated", "reference", "linear"])
 def test_fusing_late_equals_replaying_the_measurements_in_time_order(make):
     # Times on a binary grid, so that t − lag is an update time exactly. A filter fed each
     # measurement late (lag = 4 samples) must give, at every t, what a filter that saw every
@@ -269,8 +274,9 @@ def old_update(filter_, t, measurement, command=None):
     return (filter_.pose.copy(), filter_.P.copy(), stale, accepted, rejected)
 
 
-@pytest.mark.parametrize("make", [PoseEkf, LinearKf])
+@pytest.mark.parametrize("make", [ReferenceEkf, LinearKf], ids=["reference", "linear"])
 def test_captured_now_or_none_is_bit_identical_to_the_update_without_capture_times(make):
+    # The oracle's correction is numpy's: bit for bit it is the reference filter's (the generated one: below).
     rng = np.random.default_rng(2)
     settings = KalmanSettings(reacquire_after=3, stale_after=0.05)
     oracle, unstamped, stamped = make(settings), make(settings), make(settings)
@@ -345,3 +351,139 @@ def test_the_first_measurement_late_starts_at_its_capture_time():
     estimate = ekf.update(1.0, np.array([0.0, 0.0, 0.0]), Command(0.1, 0.0), captured_at=0.94)
     np.testing.assert_allclose(estimate.pose, [0.006, 0.0, 0.0], atol=1e-12)  # predicted over the 60 ms
     assert estimate.accepted and not estimate.stale
+
+
+# The generated EKF (one CasADi function per step) against the numpy reference (``generated=False``).
+
+def random_drive(seed, steps, settings):
+    """Update a generated and a reference EKF alike through a random drive; yield z, its lag and both estimates.
+
+    Random commands and update intervals; the heading turns through several ±π wraps (measurements
+    wrapped to (−π, π]); 10 % missing frames, 2 % NaN frames, 6 % outliers 5 cm off (some in runs, to
+    reacquire), and 30 % of the frames late by up to 8 samples (some older than the last fused one).
+    """
+    rng = np.random.default_rng(seed)
+    generated, reference = PoseEkf(settings), PoseEkf(settings, generated=False)
+    poses, times, t = [np.array([0.2, -0.1, 3.0])], [0.0], 0.0
+    outlier_run = 0
+    for k in range(steps):
+        h = rng.uniform(0.005, 0.02)
+        command = Command(rng.uniform(-0.1, 0.2), rng.uniform(-3, 4)) if k else None
+        if command is not None:
+            poses.append(arc(poses[-1], command.v, command.omega, h))
+            t += h
+            times.append(t)
+        lag = int(rng.integers(1, 9)) if rng.random() < 0.3 and len(poses) > 9 else 0
+        z = poses[-1 - lag] + rng.normal(0, [5e-4, 5e-4, 0.02])
+        z[2] = wrap_angle(z[2])
+        if outlier_run or rng.random() < 0.02:
+            outlier_run = outlier_run - 1 if outlier_run else int(rng.integers(1, 7))
+            z[:2] += 0.05
+        draw = rng.random()
+        z = None if draw < 0.1 else np.array([np.nan, 0.0, 0.0]) if draw < 0.12 else z
+        captured_at = times[-1 - lag] if lag else None
+        yield (z, lag, generated.update(t, z, command, captured_at=captured_at),
+               reference.update(t, z, command, captured_at=captured_at), generated, reference)
+
+
+def test_generated_ekf_agrees_with_the_reference_over_a_long_random_drive():
+    settings = KalmanSettings(reacquire_after=3, stale_after=0.05, history_s=0.1)
+    counts = dict.fromkeys(("estimates", "accepted", "rejected", "predict_only", "reacquired", "wrapped", "late"), 0)
+    headings = []
+    for z, lag, mine, theirs, generated, reference in random_drive(4, 4000, settings):
+        if theirs is None:
+            assert mine is None
+            continue
+        np.testing.assert_allclose(mine.pose, theirs.pose, rtol=0, atol=1e-12)
+        scale = np.abs(theirs.covariance).max()
+        np.testing.assert_allclose(mine.covariance, theirs.covariance, rtol=0, atol=1e-12 * scale)
+        assert (mine.accepted, mine.rejected, mine.stale) == (theirs.accepted, theirs.rejected, theirs.stale)
+        assert generated._rejections == reference._rejections and generated.too_old == reference.too_old
+        counts["estimates"] += 1
+        counts["accepted"] += theirs.accepted
+        counts["late"] += bool(lag and theirs.accepted)
+        counts["rejected"] += theirs.rejected
+        counts["predict_only"] += not theirs.accepted and not theirs.rejected
+        counts["reacquired"] += theirs.accepted and np.array_equal(theirs.covariance, settings.R)
+        # A measured heading more than π from the (continuous) estimate: its innovation was wrapped.
+        counts["wrapped"] += bool(theirs.accepted and z is not None and abs(z[2] - theirs.pose[2]) > np.pi)
+        headings.append(theirs.pose[2])
+    # The drive did exercise every path: gating, reacquisition, missing frames, late fusion, drops, wraps.
+    assert counts["estimates"] > 3900 and counts["accepted"] > 2000 and counts["wrapped"] > 50
+    assert counts["late"] > 150
+    assert counts["rejected"] > 100 and counts["reacquired"] > 10 and counts["predict_only"] > 300
+    assert reference.too_old > 20 and np.ptp(headings) > 2 * np.pi
+    # And the two did run different code: the generated functions, and the numpy update.
+    assert generated._generated is not None and reference._generated is None
+
+
+def test_the_generated_gating_decision_is_the_reference_one_at_the_threshold():
+    # Innovations of Mahalanobis distance within ±1e-6 of the gate, each side: the generated
+    # step must gate (and count rejections, and reacquire) exactly where the numpy update does.
+    settings = KalmanSettings(reacquire_after=3)
+    rng = np.random.default_rng(9)
+    sides = {True: 0, False: 0}
+    generated, reference = PoseEkf(settings), PoseEkf(settings, generated=False)
+    for _ in range(300):
+        pose = rng.normal(0, [0.3, 0.3, 3.0])
+        root = rng.normal(0, 1e-2, (3, 3)) * np.array([0.1, 0.1, 1.0])[:, None]  # correlated, heading widest
+        covariance = root @ root.T + np.diag([1e-8, 1e-8, 1e-6])
+        rejections = int(rng.integers(0, 3))
+        for filter_ in (generated, reference):
+            filter_.reset(pose, covariance)
+            filter_._rejections = rejections
+        S = covariance + settings.R
+        direction = rng.normal(size=3)
+        direction /= np.sqrt(direction @ np.linalg.solve(S, direction))  # Mahalanobis length 1
+        distance = settings.gate * (1 + rng.choice([-1, 1]) * rng.uniform(1e-9, 1e-6))
+        z = pose + np.sqrt(distance) * direction
+        z[2] = wrap_angle(z[2])
+        flags = [f._predict_correct(None, 0.0, z.copy(), 1.0) for f in (generated, reference)]
+        assert flags[0] == flags[1]
+        assert generated._rejections == reference._rejections
+        np.testing.assert_allclose(generated.pose, reference.pose, rtol=0, atol=1e-12)
+        sides[distance > settings.gate] += 1
+    assert min(sides.values()) > 100
+
+
+def test_the_generated_functions_follow_the_settings():
+    # Built once per settings (cached); replacing the filter's settings takes effect at the next step.
+    assert ekf_functions(KalmanSettings()) is ekf_functions(KalmanSettings())
+    ekf = PoseEkf()
+    ekf.update(0.0, np.zeros(3))
+    assert ekf.update(0.01, np.array([0.05, 0.0, 0.0])).rejected  # 5 cm against a 0.5 mm sigma: gated
+    ekf.settings = KalmanSettings(gate=0.0)
+    assert ekf.update(0.02, np.array([0.05, 0.0, 0.0])).accepted  # no gate any more
+    ekf.predict(Command(0.1, 0.0), -1.0)  # no time: no change
+    before = ekf.pose.copy(), ekf.P.copy()
+    ekf.predict(Command(0.1, 0.0), 0.0)
+    assert np.array_equal(ekf.pose, before[0]) and np.array_equal(ekf.P, before[1])
+
+
+def test_the_generated_update_is_bit_identical_with_capture_time_now_or_none():
+    rng = np.random.default_rng(2)
+    settings = KalmanSettings(reacquire_after=3, stale_after=0.05)
+    unstamped, stamped = PoseEkf(settings), PoseEkf(settings)
+    pose, t = np.zeros(3), 0.0
+    for k in range(500):
+        t += rng.uniform(0.005, 0.02)
+        command = Command(rng.uniform(-0.1, 0.2), rng.uniform(-2, 2)) if k else None
+        if command is not None:
+            pose = arc(pose, command.v, command.omega, 0.01)
+        draw = rng.random()
+        z = None if draw < 0.1 else pose + rng.normal(0, [5e-4, 5e-4, 0.02]) + (0.05 if draw < 0.15 else 0.0)
+        first, second = unstamped.update(t, z, command), stamped.update(t, z, command, captured_at=t)
+        assert np.array_equal(first.pose, second.pose) and np.array_equal(first.covariance, second.covariance)
+        assert (first.stale, first.accepted, first.rejected) == (second.stale, second.accepted, second.rejected)
+
+
+def test_the_generated_heading_wrap_is_wrap_angle_bit_for_bit():
+    import casadi as ca
+
+    from nmpc_khepera.estimation.kalman import _wrap_sx
+
+    angle = ca.SX.sym("a")
+    wrap = ca.Function("wrap", [angle], [_wrap_sx(angle)])
+    angles = np.concatenate([[0.0, np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 2 * np.pi, -2 * np.pi, np.nextafter(np.pi, 4)],
+                             np.random.default_rng(1).uniform(-20, 20, 200)])
+    np.testing.assert_array_equal(np.asarray(wrap(angles.reshape(1, -1))).ravel(), wrap_angle(angles))

@@ -4,7 +4,11 @@
   unicycle step (the CasADi arcs map and its Jacobian) from the applied (v, ω)
   over the elapsed time, with angle-wrapped residuals, Mahalanobis gating of
   outliers, prediction-only steps on missing frames, and a ``stale`` flag
-  after ``stale_after`` seconds without an accepted measurement.
+  after ``stale_after`` seconds without an accepted measurement. By default a
+  whole step (predict, gated update, reacquisition) is one generated CasADi
+  function (:func:`ekf_functions`) called through
+  :class:`~nmpc_khepera.fastcall.FastFunction`; ``PoseEkf(generated=False)``
+  runs the numpy reference implementation, which the tests compare it with.
 * :class:`LinearKf`: the thesis's plain linear filter, a random walk per
   coordinate that ignores the inputs. The loop and ``run`` use the EKF; this
   one is for scripts (same ``update``), and no command selects it.
@@ -15,8 +19,10 @@ The heading estimate is kept continuous (not wrapped), so it never jumps by 2π.
 from __future__ import annotations
 
 import abc
+import time
 from collections import deque
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import casadi as ca
@@ -154,7 +160,7 @@ class _PoseFilter(abc.ABC):
         last accepted measurement.
         """
         z = None if measurement is None else np.asarray(measurement, dtype=float)
-        if z is not None and not np.all(np.isfinite(z)):
+        if z is not None and not np.isfinite(z).all():  # the method: np.all's dispatch costs µs per call
             z = None
         late = captured_at if z is not None and captured_at is not None and captured_at < t else None
         if self.pose is None:
@@ -171,13 +177,19 @@ class _PoseFilter(abc.ABC):
         accepted = rejected = False
         if late is not None and z is not None:
             accepted, rejected = self._fuse_late(t, z, late)
-        else:
+        elif z is None:
             self.predict(command, max(t - previous, 0.0))
             self._t = t
-            if z is not None:
-                accepted, rejected = self._correct(z, t)
+        else:
+            accepted, rejected = self._predict_correct(command, max(t - previous, 0.0), z, t)
+            self._t = t
         stale = self._t_measured is None or t - self._t_measured > self.settings.stale_after
         return Estimate(self.pose.copy(), self.P.copy(), stale, accepted, rejected)
+
+    def _predict_correct(self, command: Command | None, dt: float, z: np.ndarray, at: float) -> tuple[bool, bool]:
+        """Predict over ``dt`` with ``command``, then correct with ``z`` taken at ``at``: (accepted, rejected)."""
+        self.predict(command, dt)
+        return self._correct(z, at)
 
     def _correct(self, z: np.ndarray, at: float) -> tuple[bool, bool]:
         """Correct the pose with ``z`` taken at ``at`` (gated, innovation wrapped): (accepted, rejected)."""
@@ -242,8 +254,7 @@ class _PoseFilter(abc.ABC):
         later = [history.pop() for _ in range(len(history) - 1 - index)][::-1]
         base = history.pop()
         self.pose, self.P = base.pose.copy(), base.P.copy()
-        self.predict(base.motion, captured_at - base.t)
-        accepted, rejected = self._correct(z, captured_at)
+        accepted, rejected = self._predict_correct(base.motion, captured_at - base.t, z, captured_at)
         if captured_at > base.t:
             history.append(base)
         history.append(_Past(captured_at, self.pose.copy(), self.P.copy(), base.motion))
@@ -290,26 +301,192 @@ class MotorPrediction:
         return Command((left + right) / 2, (right - left) / self._model.axle_length)
 
 
-class PoseEkf(_PoseFilter):
-    """Extended Kalman filter with the unicycle's exact (arcs) prediction."""
+#: Where each entry of a 3 × 3 symmetric matrix sits in its packed upper triangle (CasADi's column-major order).
+_UNPACK = np.array([[0, 1, 3], [1, 2, 4], [3, 4, 5]])
 
-    def __init__(self, settings: KalmanSettings | None = None, axle_length: float = AXLE_LENGTH_M) -> None:
+
+def _wrap_sx(angle: ca.SX) -> ca.SX:
+    """:func:`~nmpc_khepera.model.wrap_angle` in CasADi: numpy's ``mod`` is C's ``fmod`` moved to [0, 2π)."""
+    remainder = ca.fmod(angle + np.pi, 2 * np.pi)
+    wrapped = ca.if_else(remainder < 0, remainder + 2 * np.pi, remainder) - np.pi
+    return ca.if_else(wrapped == -np.pi, np.pi, wrapped)
+
+
+def _inverse_3x3(M: ca.SX) -> ca.SX:
+    """The inverse of a 3 × 3 matrix by cofactors: a fixed expression, no pivoting to generate."""
+    cofactors = ca.SX(3, 3)
+    for i in range(3):
+        for j in range(3):
+            rows, cols = [r for r in range(3) if r != i], [c for c in range(3) if c != j]
+            minor = M[rows[0], cols[0]] * M[rows[1], cols[1]] - M[rows[0], cols[1]] * M[rows[1], cols[0]]
+            cofactors[i, j] = (-1) ** (i + j) * minor
+    determinant = M[0, 0] * cofactors[0, 0] + M[0, 1] * cofactors[0, 1] + M[0, 2] * cofactors[0, 2]
+    return cofactors.T / determinant
+
+
+def _packed(P: ca.SX) -> ca.SX:
+    """The upper triangle of ``P``, column by column: the six numbers of a symmetric 3 × 3 matrix."""
+    return ca.vertcat(P[0, 0], P[0, 1], P[1, 1], P[0, 2], P[1, 2], P[2, 2])
+
+
+@lru_cache(maxsize=16)
+def ekf_functions(settings: KalmanSettings, axle_length: float = AXLE_LENGTH_M) -> tuple[ca.Function, ca.Function]:
+    """The EKF's prediction and whole step as CasADi SX functions, built once per settings.
+
+    Parameters
+    ----------
+    settings : KalmanSettings
+        Noise levels and gating, baked into the functions as constants.
+    axle_length : float
+        Of the :class:`~nmpc_khepera.model.UnicycleModel` whose arcs step predicts.
+
+    Returns
+    -------
+    predict : casadi.Function
+        ``predict(x, P, (v, ω, h)) -> (x⁺, P⁺ packed)``: :meth:`PoseEkf.predict`'s arithmetic over
+        ``h`` s with the input (v, ω), the pose and covariance unchanged when ``h <= 0``.
+    step : casadi.Function
+        ``step(x, P, z, (v, ω, h, rejections)) -> (x⁺, P⁺ packed, flags)``: the prediction, then the
+        update with ``z`` as :meth:`_PoseFilter._correct` does it: heading innovation wrapped to
+        (−π, π], Mahalanobis gate, and after ``reacquire_after`` consecutive gated measurements a
+        restart from ``z`` with covariance R. ``flags`` = (accepted, rejected, rejections after
+        this step), as 0/1 and a count.
+
+    Notes
+    -----
+    ``P`` goes in as a full 3 × 3 matrix (what the filter holds, whatever the caller set) and
+    comes out packed, as its upper triangle column by column (``P⁺[i, j]`` for i ≤ j): the
+    result is symmetric by construction. The scalars share one input, as each input costs a
+    numpy conversion per call (:class:`~nmpc_khepera.fastcall.FastFunction`). Both branches of
+    every ``if_else`` are evaluated (SX has no jumps), which costs nothing at this size.
+    """
+    model = UnicycleModel(axle_length)
+    x, P, z, w = ca.SX.sym("x", 3), ca.SX.sym("P", 3, 3), ca.SX.sym("z", 3), ca.SX.sym("w", 4)
+    u, h, rejections = w[:2], w[2], w[3]
+    A, B = model.jacobians(Discretisation.ARCS)(x, u, h)
+    Qu = ca.diag(ca.DM([settings.speed_sigma**2, settings.turn_sigma**2]))
+    drift = ca.diag(ca.DM([settings.drift_sigma**2, settings.drift_sigma**2, 0.0]))
+    moves = h > 0  # the Python filter skips a step of no (or negative) duration
+    x_pred = ca.if_else(moves, model.step(Discretisation.ARCS)(x, u, h), x)
+    P_pred = ca.if_else(moves, ca.mtimes([A, P, A.T]) + ca.mtimes([B, Qu, B.T]) + drift * h, P)
+    predict = ca.Function("ekf_predict", [x, P, w[:3]], [x_pred, _packed(P_pred)],
+                          ["x", "P", "motion"], ["x_next", "P_next"])
+
+    R = ca.DM(settings.R)
+    innovation = ca.vertcat(z[0] - x_pred[0], z[1] - x_pred[1], _wrap_sx(z[2] - x_pred[2]))
+    S_inv = _inverse_3x3(P_pred + R)
+    distance = ca.dot(innovation, ca.mtimes(S_inv, innovation))
+    gated = distance > settings.gate if settings.gate else ca.SX(0)  # gate = 0 disables gating
+    reacquire = ca.logic_and(gated, rejections + 1 >= settings.reacquire_after)
+    K = ca.mtimes(P_pred, S_inv)
+    P_fused = ca.mtimes(ca.DM.eye(3) - K, P_pred)
+    P_fused = (P_fused + P_fused.T) / 2
+    x_next = ca.if_else(gated, ca.if_else(reacquire, z, x_pred), x_pred + ca.mtimes(K, innovation))
+    P_next = ca.if_else(gated, ca.if_else(reacquire, R, P_pred), P_fused)
+    rejected = ca.logic_and(gated, ca.logic_not(reacquire))
+    flags = ca.vertcat(ca.logic_not(rejected), rejected, ca.if_else(rejected, rejections + 1, 0))
+    step = ca.Function("ekf_step", [x, P, z, w], [x_next, _packed(P_next), flags],
+                       ["x", "P", "z", "motion"], ["x_next", "P_next", "flags"])
+    return predict, step
+
+
+class _Generated(NamedTuple):
+    """The generated functions of one settings object, each bound to its own buffers."""
+
+    settings: KalmanSettings
+    predict: FastFunction
+    step: FastFunction
+
+
+class PoseEkf(_PoseFilter):
+    """Extended Kalman filter with the unicycle's exact (arcs) prediction.
+
+    Parameters
+    ----------
+    settings : KalmanSettings, optional
+        Noise levels, gating and history.
+    axle_length : float
+        Of the unicycle model (the arcs step does not depend on it).
+    generated : bool
+        True (the default): each step is one call of the generated CasADi function of
+        :func:`ekf_functions` (predict and gated update together, or the prediction alone on a
+        missing frame). False: the numpy reference implementation (two generated calls for the
+        step and its Jacobians, the update in numpy), kept to check the generated one against.
+        The two agree to rounding (about 1e-16 relative), not bit for bit.
+
+    Notes
+    -----
+    A late measurement (``update(..., captured_at=...)``) takes the same path either way: the
+    rewind through the history is Python, and each piece of motion on it is one call of the
+    chosen implementation (the step at the capture time, predictions through the recorded
+    motions after it). The generated functions are rebuilt when :attr:`settings` is replaced.
+
+    Where the reference raises ``LinAlgError`` on a singular innovation covariance, the
+    generated step returns non-finite numbers (it cannot raise); neither happens with a
+    positive-definite R.
+    """
+
+    def __init__(self, settings: KalmanSettings | None = None, axle_length: float = AXLE_LENGTH_M,
+                 generated: bool = True) -> None:
         super().__init__(settings)
-        model = UnicycleModel(axle_length)
-        self._step = FastFunction(model.step(Discretisation.ARCS))
-        x, u, h = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h")
-        A, B = model.jacobians(Discretisation.ARCS)(x, u, h)
-        self._jacobians = FastFunction(ca.Function("ekf_jacobians", [x, u, h], [ca.densify(A), ca.densify(B)]))
+        self.axle_length = axle_length
+        self.generated = generated
+        self._generated: _Generated | None = None
+        self._motion = np.zeros(4)  # (v, ω, dt, rejections): filled in place, cheaper than a new array per call
+        self._motion_only = self._motion[:3]  # the prediction's input: a view of it
+        if not generated:
+            model = UnicycleModel(axle_length)
+            self._step = FastFunction(model.step(Discretisation.ARCS))
+            x, u, h = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("h")
+            A, B = model.jacobians(Discretisation.ARCS)(x, u, h)
+            self._jacobians = FastFunction(ca.Function("ekf_jacobians", [x, u, h], [ca.densify(A), ca.densify(B)]))
+
+    def _functions(self) -> _Generated:
+        """The generated functions for :attr:`settings`, bound to this filter's buffers."""
+        functions = self._generated
+        if functions is None or functions.settings is not self.settings:
+            predict, step = ekf_functions(self.settings, self.axle_length)
+            functions = self._generated = _Generated(self.settings, FastFunction(predict), FastFunction(step))
+        return functions
+
+    def _set_motion(self, command: Command | None, dt: float) -> np.ndarray:
+        """The generated functions' (v, ω, dt, …) input, written in place."""
+        motion = self._motion
+        if command is None:
+            motion[0] = motion[1] = 0.0
+        else:
+            motion[0], motion[1] = command.v, command.omega
+        motion[2] = dt
+        return motion
 
     def predict(self, command: Command | None, dt: float) -> None:
         """Propagate the pose and covariance over ``dt`` with the exact unicycle step and its Jacobians."""
         if dt <= 0:
+            return
+        if self.generated:
+            self._set_motion(command, dt)
+            pose, packed = self._functions().predict(self.pose, self.P, self._motion_only)
+            self.pose, self.P = pose.copy(), packed[_UNPACK]
             return
         u = np.zeros(2) if command is None else np.array([command.v, command.omega])
         A, B = (m.reshape(3, -1, order="F").copy() for m in self._jacobians(self.pose, u, dt))
         self.pose = self._step(self.pose, u, dt)[0].copy()
         noise = self._noise()
         self.P = A @ self.P @ A.T + B @ noise.Qu @ B.T + noise.drift * dt
+
+    def _predict_correct(self, command: Command | None, dt: float, z: np.ndarray, at: float) -> tuple[bool, bool]:
+        """Predict and correct in one call of the generated step (the reference when not :attr:`generated`)."""
+        if not self.generated:
+            return super()._predict_correct(command, dt, z, at)
+        motion = self._set_motion(command, dt)
+        motion[3] = self._rejections
+        pose, packed, flags = self._functions().step(self.pose, self.P, z, motion)
+        self.pose, self.P = pose.copy(), packed[_UNPACK]
+        accepted, rejected, rejections = flags.tolist()
+        self._rejections = int(rejections)
+        if accepted:
+            self._t_measured = at
+        return bool(accepted), bool(rejected)
 
 
 class LinearKf(_PoseFilter):
@@ -322,10 +499,48 @@ class LinearKf(_PoseFilter):
         self.P = self.P + np.diag([rate**2, rate**2, s.turn_sigma**2]) * max(dt, 0.0)
 
 
+def time_steps(steps: int = 10000, dt: float = 0.01, lag: float | None = None) -> dict[str, np.ndarray]:
+    """Wall time, s, of each ``update`` of the reference and the generated EKF, run in lock-step.
+
+    The drive of ``benchmarks/vision.py``'s EKF rows: a 0.1 m radius arc at (0.1 m/s, 1 rad/s), a
+    noisy measurement every ``dt`` s, taken ``lag`` s before the update (fused at its capture
+    time) or, when None, at it. Both filters see the same measurements and the same load.
+
+    Parameters
+    ----------
+    steps : int
+        Updates per filter.
+    dt : float
+        The sample, s.
+    lag : float, optional
+        How old each measurement is when it arrives, s; None: taken at the update.
+
+    Returns
+    -------
+    dict
+        ``{"python": times, "generated": times}``, one entry per step.
+    """
+    command = Command(0.1, 1.0)
+    filters = {"python": PoseEkf(generated=False), "generated": PoseEkf()}
+    times = {name: np.empty(steps) for name in filters}
+    rng = np.random.default_rng(0)
+    for ekf in filters.values():
+        ekf.update(0.0, np.zeros(3))
+    for k in range(1, steps + 1):
+        t = k * dt
+        seen = t - (lag or 0.0)
+        z = np.array([0.1 * np.sin(seen), 0.1 * (1 - np.cos(seen)), seen]) + rng.normal(0, [5e-4, 5e-4, 0.02])
+        for name, ekf in filters.items():
+            started = time.perf_counter()
+            ekf.update(t, z, command, captured_at=None if lag is None else seen)
+            times[name][k - 1] = time.perf_counter() - started
+    return times
+
+
 def heading_continuity(headings) -> float:
     """The largest step between consecutive headings, rad (2π jumps would show here)."""
     headings = np.asarray(headings, dtype=float)
     return float(np.max(np.abs(np.diff(headings)))) if headings.size > 1 else 0.0
 
 
-__all__ = ["Estimate", "KalmanSettings", "LinearKf", "PoseEkf", "heading_continuity"]
+__all__ = ["Estimate", "KalmanSettings", "LinearKf", "PoseEkf", "ekf_functions", "heading_continuity"]

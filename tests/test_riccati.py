@@ -55,7 +55,7 @@ def _sparse_kkt_step(ocp, w_bar, p, x_hat):
 @pytest.mark.parametrize("Np, Nc, kind, R", CASES)
 def test_the_riccati_step_is_the_sparse_kkt_step(Np, Nc, kind, R):
     problem, ocp, w_bar, p, x_hat = _case(Np, Nc, kind, R)
-    linearise, feedback, _, _ = structured_functions(problem, ocp, 10.0)
+    linearise, feedback, _, _ = structured_functions(problem, ocp, 10.0, 4)
     w = np.asarray(feedback(linearise(w_bar, p), w_bar, x_hat)[0]).ravel()
     np.testing.assert_allclose(w, _sparse_kkt_step(ocp, w_bar, p, x_hat), atol=1e-9)
 
@@ -63,8 +63,8 @@ def test_the_riccati_step_is_the_sparse_kkt_step(Np, Nc, kind, R):
 @pytest.mark.parametrize("Np, Nc, kind, R", CASES)
 def test_structured_and_condensed_give_the_same_free_and_bounded_steps(Np, Nc, kind, R):
     problem, ocp, w_bar, p, x_hat = _case(Np, Nc, kind, R)
-    structured = structured_functions(problem, ocp, 10.0)
-    condensed = condensed_functions(ocp)
+    structured = structured_functions(problem, ocp, 10.0, 4)
+    condensed = condensed_functions(ocp, 4)
     data_s, data_c = structured[0](w_bar, p), condensed[0](w_bar, p)
     w_s, violated_s = structured[1](data_s, w_bar, x_hat)
     w_c, violated_c = condensed[1](data_c, w_bar, x_hat)
@@ -78,7 +78,7 @@ def test_structured_and_condensed_give_the_same_free_and_bounded_steps(Np, Nc, k
 
 def test_the_bounded_step_holds_the_bounds_where_the_free_step_breaks_them():
     problem, ocp, w_bar, p, x_hat = _case(12, 11, ModelKind.KINEMATIC, "0.1,0.1", seed=3)
-    linearise, feedback, feedback_qp, _ = structured_functions(problem, ocp, 10.0)
+    linearise, feedback, feedback_qp, _ = structured_functions(problem, ocp, 10.0, 4)
     data = linearise(w_bar, p)
     layout, W = ocp.layout, ocp.wheel_matrix
 

@@ -86,3 +86,23 @@ def test_a_corrupted_compiled_structured_rti_is_rebuilt(caplog):
                           make_plant(compiled_problem))
     assert any("rebuilding" in record.getMessage() for record in caplog.records), caplog.text
     np.testing.assert_allclose(_inputs(rebuilt), _inputs(python), atol=1e-9)
+
+
+@pytest.mark.parametrize("structure", ["riccati", "condensed"])
+def test_a_capped_bounded_qp_applies_the_shifted_plan(structure):
+    problem = configure(load_problem("sine"), "nmpc-rti", ["horizon.Np=10", "horizon.Nc=9", *BOUND_ACTIVE])
+    controller = make_controller("nmpc-rti", {"structure": structure})
+    capped = make_controller("nmpc-rti", {"structure": structure, "qp_iterations": 1})
+    controller.reset(problem)
+    capped.reset(problem)
+    x = np.asarray(problem.x0, dtype=float)
+    first = controller.step(0.0, x, problem.reference)
+    assert first.info.status.value == "ok"
+    planned = controller.plan.input_at(problem.dt)
+    controller._feedback_qp = capped._feedback_qp  # one active-set iteration per variable: not enough here
+    second = controller.feedback(problem.dt, x, problem.reference)
+    assert second.info.status.value == "fallback"
+    assert (second.v, second.omega) == pytest.approx(tuple(planned), abs=1e-12)
+    # Without a plan, a capped QP stops the robot.
+    stopped = capped.feedback(0.0, x, problem.reference)
+    assert (stopped.v, stopped.omega) == (0.0, 0.0) and stopped.info.status.value == "fallback"

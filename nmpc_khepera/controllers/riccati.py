@@ -47,9 +47,6 @@ import numpy as np
 from ..problem import Problem
 from .ocp import OcpWeights, TrackingOcp, state_residual
 
-#: Active-set iterations the bounded QP may take, per decision variable: the cap on its work.
-QP_ITERATIONS_PER_VARIABLE = 4
-
 
 @dataclass(frozen=True)
 class _Block:
@@ -108,9 +105,11 @@ def _riccati_update(Jz, Ju, r, A, B, d, P, p):
     return (P_new + P_new.T) / 2, q_z + ca.mtimes(Q_uz.T, k), K, k
 
 
-def structured_functions(problem: Problem, ocp: TrackingOcp,
-                         terminal_weight: float) -> tuple[ca.Function, ca.Function, ca.Function, int]:
+def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: float,
+                         qp_iterations: int) -> tuple[ca.Function, ca.Function, ca.Function, int]:
     """The structured RTI's functions, with the signatures of :func:`.rti.condensed_functions`.
+
+    ``qp_iterations`` caps the bounded QP's active-set iterations per decision variable.
 
     Returns
     -------
@@ -268,7 +267,7 @@ def structured_functions(problem: Problem, ocp: TrackingOcp,
     lower, upper = -limit - wheels_bar, limit - wheels_bar
     du_free = ca.vertcat(*du_all)
     qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W_all.sparsity()},
-                  {"error_on_fail": False, "daqp": {"iter_limit": QP_ITERATIONS_PER_VARIABLE * n_u}})
+                  {"error_on_fail": False, "daqp": {"iter_limit": qp_iterations * n_u}})
     du_qp = qp(h=(H + H.T) / 2, g=g, a=W_all, lba=lower, uba=upper, x0=du_free)["x"]
     total = ca.sum1(du_qp)
     finite = ca.logic_and(total == total, ca.fabs(total) < np.inf)

@@ -49,6 +49,7 @@ import casadi as ca
 import numpy as np
 
 from .. import codegen
+from ..bounds import bounded
 from ..command import Command, Status
 from ..fastcall import FastFunction
 from ..problem import Problem
@@ -67,11 +68,13 @@ def _stage_residuals(ocp: TrackingOcp):
     return ca.Function("residual", [ocp.w, ocp.p], [ocp.residual])
 
 
-def _qp_step(H, g, W, lower, upper, du_free, limit):
+def _qp_step(H, g, W, lower, upper, du_free, limit, qp_iterations):
     """The QP's δU and a success flag (finite, and within the bounds to 1e-6·limit)."""
     n_u = H.shape[0]
     # DAQP (dual active set): qrqp returned "success" with bounds violated on these ill-conditioned QPs.
-    qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W.sparsity()}, {"error_on_fail": False})
+    # Its iterates are infeasible until it ends, so a capped solve fails the bound check: the plan's fallback.
+    qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W.sparsity()},
+                  {"error_on_fail": False, "daqp": {"iter_limit": qp_iterations * n_u}})
     du = qp(h=H, g=g, a=W, lba=lower, uba=upper, x0=du_free)["x"]
     total = ca.sum1(du)
     finite = ca.logic_and(total == total, ca.fabs(total) < np.inf)
@@ -94,13 +97,20 @@ class RtiParams(NmpcParams):
     ----------
     structure : Structure
         ``riccati`` (default; work linear in Np) or ``condensed``.
+    qp_iterations : int
+        The cap on the bounded QP's work: DAQP's active-set iterations per
+        decision variable. A capped QP is a failed step, and the controller
+        applies its shifted plan (§9.2).
     """
 
     structure: Structure = Structure.RICCATI
+    qp_iterations: int = bounded(4, 1, 1000, integer=True)
 
 
-def condensed_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.Function, int]:
+def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Function, ca.Function, ca.Function, int]:
     """The condensed RTI's linearisation and feedback functions.
+
+    ``qp_iterations`` caps the bounded QP's active-set iterations per decision variable.
 
     Returns
     -------
@@ -190,7 +200,7 @@ def condensed_functions(ocp: TrackingOcp) -> tuple[ca.Function, ca.Function, ca.
     lower, upper = -limit - wheels_, limit - wheels_
     wheels_free = ca.mtimes(W_dm, du_free)
     violated = ca.mmax(ca.fmax(wheels_free - upper, lower - wheels_free)) > 0
-    du_qp, qp_ok = _qp_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit)
+    du_qp, qp_ok = _qp_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit, qp_iterations)
 
     def updated(du):
         dX = ca.mtimes(Gamma_, dx0) + ca.mtimes(Phi_, du) + c_
@@ -238,9 +248,10 @@ def rti_functions(problem: Problem, ocp: TrackingOcp, params: RtiParams) -> tupl
     step, then linearised), ``rti_feedback`` and ``rti_feedback_qp``.
     """
     if params.structure is Structure.RICCATI:
-        linearise, feedback, feedback_qp, n_data = structured_functions(problem, ocp, params.terminal_weight)
+        linearise, feedback, feedback_qp, n_data = structured_functions(problem, ocp, params.terminal_weight,
+                                                                        params.qp_iterations)
     else:
-        linearise, feedback, feedback_qp, n_data = condensed_functions(ocp)
+        linearise, feedback, feedback_qp, n_data = condensed_functions(ocp, params.qp_iterations)
     w, p = ca.MX.sym("w", ocp.layout.n_w), ca.MX.sym("p", ocp.n_p)
     w_bar = ca.mtimes(shift_matrix(ocp.layout, problem.prediction_dt, problem.dt), w)
     prepare = ca.Function("rti_prepare", [w, p], [linearise(w_bar, p), ca.densify(w_bar)], ["w", "p"],

@@ -98,7 +98,8 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as a sparse OSQP QP with wheel-speed (and Δu) bounds"),
     "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT or sqpmethod with qrqp / OSQP)",
                            adapt=nmpc_adapt),
-    "nmpc-rti": ControllerSpec(RealTimeIteration, "nonlinear MPC by real-time iteration (Gauss-Newton; Riccati or condensed)",
+    "nmpc-rti": ControllerSpec(RealTimeIteration,
+                               "nonlinear MPC by real-time iteration (Gauss-Newton; Riccati or condensed)",
                                adapt=nmpc_adapt),
     "nmpc-dyn": ControllerSpec(RealTimeIteration, "RTI on the dynamic model: wheel lags, dry friction, motor commands "
                                "(model.motors)", {"model": ModelKind.DYNAMIC}, adapt=nmpc_adapt, fixed=("model",)),

@@ -4,7 +4,8 @@ A controller that can be compiled has ``export(problem) -> Export``: the
 CasADi functions (or a generator of its own, OSQP's), the library's name,
 the cache key's inputs, and what a C ``main`` and the README need. This
 module knows no controller: :func:`load` gives the compiled functions of an
-:class:`Export` (``controller.compiled=true``), :func:`write_package` writes
+:class:`Export` (``controller.compiled=true``), :func:`load_shared` opens with
+ctypes the library of one whose C comes from a generator of its own (OSQP's), :func:`write_package` writes
 its sources, library, ``main`` and README (``nmpc-khepera codegen``).
 
 Compiled libraries link only what the casadi wheel ships (DAQP for
@@ -18,6 +19,7 @@ CasADi and generator versions), not of run-only settings such as ``steps``,
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import enum
 import hashlib
@@ -266,6 +268,60 @@ def load(export: Export) -> list[ca.Function]:
     if export.functions is None:
         raise CodegenError(f"codegen: {export.library} is not a CasADi library and cannot be loaded")
     return load_library(export.key, export.library, export.functions, export.loads)
+
+
+def _compile_hidden(sources: Sequence[Path], output: Path, includes: Sequence[Path],
+                    libraries: Sequence[str]) -> Path:
+    """A shared library of ``sources`` whose symbols are hidden but those marked ``visibility("default")``."""
+    compiler = find_compiler()
+    _, lib = casadi_paths()
+    command = [compiler, OPTIMISATION, "-fPIC", "-shared", "-fvisibility=hidden", *map(str, sources), "-o",
+               str(output), *(f"-I{d}" for d in includes), f"-L{lib}", *(f"-l{name}" for name in libraries), "-lm",
+               f"-Wl,-rpath,{lib}"]
+    returncode, errors = _run_compiler(command, compiler)
+    if returncode != 0:
+        last = (errors.strip().splitlines() or ["(no output)"])[-1]
+        raise CodegenError(f"codegen: {_compiler_label(compiler)} failed on the generated {output.name} "
+                           f"(exit {returncode}): {last}")
+    if not output.is_file():
+        raise CodegenError(f"codegen: {_compiler_label(compiler)} exited 0 but wrote no {output.name}")
+    return output
+
+
+def load_shared(export: Export) -> ctypes.CDLL:
+    """The cached ``lib<library>.so`` of an :class:`Export` with its own generator (``sources``: OSQP's), via ctypes.
+
+    Compiled on first use and cached like :func:`load`, but with every symbol hidden except those the
+    sources mark ``__attribute__((visibility("default")))``: the generated OSQP then calls its own
+    functions, never those of the ``osqp`` Python module or of another loaded copy (same names, other
+    structs). Each call opens a fresh private copy of the cached file, so each caller gets its own
+    static workspace (the generated solver's state).
+
+    Raises
+    ------
+    CodegenError
+        ``export`` has no ``sources``, no compiler works, or the library cannot be loaded.
+    """
+    if export.sources is None:
+        raise CodegenError(f"codegen: {export.library} is a CasADi library: use load")
+    sources = export.sources
+    name = export.library
+
+    def compile_into(library: Path) -> None:
+        with interrupt_checkpoints() as checkpoint:
+            check_compiler(library.parent)
+            print(f"nmpc-khepera: generating and compiling {name} (first use; cached in {cache_root()})",
+                  file=sys.stderr)
+            generated = sources(library.parent)
+            checkpoint()
+            _compile_hidden(generated.c_files, library, generated.includes, export.libraries)
+
+    with cached_library(export.key, f"lib{name}.so", compile_into) as library:
+        try:
+            return ctypes.CDLL(str(library))
+        except OSError as exc:
+            raise CodegenError(f"codegen: cannot load {cache_root() / export.key / library.name}: "
+                               f"{str(exc).strip().splitlines()[-1]}") from None
 
 
 def write_package(export: Export, out: Path) -> list[Path]:

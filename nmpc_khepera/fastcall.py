@@ -49,6 +49,10 @@ class FastFunction:
         if len(args) != len(self._inputs):
             raise TypeError(f"{self.function.name()} takes {len(self._inputs)} arguments, got {len(args)}")
         for target, value in zip(self._inputs, args):
-            target[:] = np.ravel(value, order="F")
+            # Vectors and scalars copy as they are; only matrices need CasADi's column-major flattening.
+            if isinstance(value, (float, int)) or (isinstance(value, np.ndarray) and value.ndim <= 1):
+                target[:] = value
+            else:
+                target[:] = np.ravel(value, order="F")
         self._trigger()
         return self._outputs

@@ -95,7 +95,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
         LinearMpc, "Δu form with an input-disturbance estimate: offset-free under model mismatch",
         {"form": InputForm.INCREMENT, "correction": Correction.DISTURBANCE},
     ),
-    "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as a sparse OSQP QP with wheel-speed (and Δu) bounds"),
+    "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as an OSQP QP over the inputs with wheel-speed (and Δu) bounds"),
     "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT or sqpmethod with qrqp / OSQP)",
                            adapt=nmpc_adapt),
     "nmpc-rti": ControllerSpec(RealTimeIteration,

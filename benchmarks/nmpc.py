@@ -1,4 +1,4 @@
-"""NMPC per-step time: IPOPT vs the generated sqpmethod vs our RTI (Python, C library, C main).
+"""The fast path side by side: IPOPT, fatrop, sqpmethod, the RTIs (Python, C library, C main), LMPC, EKF.
 
 Run ``python benchmarks/nmpc.py`` (or ``nmpc-khepera bench``); the table is
 printed and appended to ``benchmarks/RESULTS.md``. See ``nmpc_khepera.bench``.
@@ -16,7 +16,7 @@ from nmpc_khepera.bench import run_bench, table
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--horizons", default="10,20,50")
+    parser.add_argument("--horizons", default="10,20,50,100")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--no-record", action="store_true")
     args = parser.parse_args()
@@ -25,7 +25,7 @@ def main() -> None:
     text = table(rows)
     print(text)
     if not args.no_record:
-        append_results("NMPC per-step time (benchmarks/nmpc.py)", text)
+        append_results("The fast path: NMPC, RTI, LMPC and EKF per step (benchmarks/nmpc.py)", text)
 
 
 if __name__ == "__main__":

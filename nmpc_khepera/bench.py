@@ -1,23 +1,29 @@
-"""NMPC timing, side by side in one run: ``nmpc-khepera bench`` and ``benchmarks/nmpc.py``.
+"""The fast path, side by side in one run: ``nmpc-khepera bench`` and ``benchmarks/nmpc.py``.
 
-For each horizon Np (prediction step 0.1 s, the sine problem, 10 ms loop),
-every solver runs the same closed loop and reports the per-step solve time
-(median, p99), its ratio to IPOPT, and the closed-loop RMS position error:
+For each horizon Np (prediction step 0.1 s, the sine problem, 10 ms loop,
+``horizon.Nc = Np − 1``) every solver runs the same closed loop, and the
+loop times each call (docs/design.md §6.4): the *step* is ``feedback`` +
+``prepare`` as the loop measures them around the controller, Python
+included. Rows:
 
-* ``ipopt``: ``nmpc`` with IPOPT, in-process (the reference);
-* ``sqp-qrqp (C)``: ``nmpc`` with CasADi's sqpmethod + qrqp, generated to C
-  and loaded in-process;
-* ``rti (Python)``: ``nmpc-rti`` with CasADi's in-process virtual machine;
-* ``rti (C lib)``: ``nmpc-rti`` with the compiled library, from Python;
-* ``rti (C main)``: the generated C ``main`` running the closed loop alone;
-* ``dyn rti (Python)``, ``dyn rti (C lib)``, ``dyn rti (C main)``: the same for
-  ``nmpc-dyn`` (the dynamic model: five states, exponential-integrator
-  substeps of 20 ms). Its RMS error is on the ideal plant, which has no motor
-  lag: the model's 30 ms lags are then a mismatch.
+* ``ipopt`` and ``fatrop``: ``nmpc`` solved to convergence (IPOPT is the
+  reference of the ``IPOPT ÷ this`` column);
+* ``sqp-qrqp (C lib)``: ``nmpc`` with the generated sqpmethod + qrqp;
+* ``rti riccati`` and ``rti condensed``: ``nmpc-rti`` with each
+  factorisation (``controller.structure``), in CasADi's virtual machine
+  (``Python``), as the compiled library called from Python (``C lib``), and
+  as the generated C ``main`` running the closed loop alone (``C main``);
+  ``C main, bound active`` starts off the reference with slow wheels, so the
+  bounded QP runs;
+* ``dyn rti riccati``: the same for ``nmpc-dyn`` (five states);
+* ``lmpc-thetaref`` (the closed form), ``lmpc-qp (Python)`` and
+  ``lmpc-qp (C)`` (OSQP's generated code): the linear MPC at the same Np;
+* ``ekf reference (numpy)`` and ``ekf generated``: one predict + update of the pose
+  EKF (:func:`nmpc_khepera.estimation.kalman.time_steps`).
 
-For the RTI the step time is the feedback phase (what the measurement waits
-for); the preparation phase, which runs while the robot moves, is reported
-next to it.
+``÷ C main`` is the step's ratio to the C main of the same controller. The
+condensed RTI is not run above Np = 50 (its work and code grow with Np³), nor
+the generated sqpmethod (its code grows with the NLP).
 """
 
 from __future__ import annotations
@@ -28,30 +34,36 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from .controllers import configure, make_controller
-from .controllers.rti import RealTimeIteration
 from .interfaces import Exporting
 from .loop import closed_loop
 from .metrics import tracking_errors
 from .plant import make_plant
-from .problem import load_problem
+from .problem import Problem, load_problem
+
+#: Largest Np at which the condensed RTI and the generated sqpmethod are run.
+LARGEST_DENSE_NP = 50
+#: Settings that make the first steps hit the wheel bound: a start off the reference, slow wheels.
+BOUND_ACTIVE = {"x0": (0.0, -0.05, 0.5), "limits.wheel_speed": 0.08}
 
 
 @dataclass(frozen=True)
 class BenchRow:
-    """One solver at one horizon."""
+    """One solver at one horizon; times in µs (None: not measured for this row)."""
 
-    Np: int
+    Np: int | None
     solver: str
-    median_us: float
-    p99_us: float
-    ratio_to_ipopt: float  # ipopt median / this median
-    rms_mm: float
-    preparation_us: float | None = None
+    step_median_us: float
+    step_p99_us: float
+    feedback_median_us: float | None = None
+    prepare_median_us: float | None = None
+    ratio_to_ipopt: float | None = None  # IPOPT's step median / this step median
+    ratio_to_c_main: float | None = None  # this step median / the C main's of the same controller
+    rms_mm: float | None = None
 
 
 def _stats(samples) -> tuple[float, float]:
@@ -59,65 +71,129 @@ def _stats(samples) -> tuple[float, float]:
     return float(np.median(samples)), float(np.percentile(samples, 99))
 
 
-def _closed_loop(problem, name: str, params: dict, warmup: int):
+@dataclass(frozen=True)
+class _Measured:
+    step: np.ndarray  # s
+    feedback: np.ndarray | None
+    prepare: np.ndarray | None
+    rms_mm: float | None
+
+
+def _closed_loop(problem: Problem, name: str, params: dict, warmup: int) -> _Measured:
     controller = make_controller(name, params)
     trajectory = closed_loop(problem, controller, make_plant(problem))
-    preparation = controller.preparation_times if isinstance(controller, RealTimeIteration) else []
-    times = trajectory.solve_time_s[warmup:-1]
+    assert trajectory.timing is not None  # the loop always times its calls
+    feedback = trajectory.timing["feedback_time_s"][warmup:-1]
+    prepare = np.nan_to_num(trajectory.timing["prepare_time_s"][warmup:-1])
     rms = float(np.sqrt(np.mean(tracking_errors(trajectory)["position"] ** 2)) * 1e3)
-    return times, rms, (np.median(preparation[warmup:]) * 1e6 if preparation else None)
+    return _Measured(feedback + prepare, feedback, prepare, rms)
 
 
-def _c_main(problem, out: Path, name: str = "nmpc-rti") -> tuple[float, float, float]:
+def _c_main(problem: Problem, name: str, params: dict) -> dict[str, Any]:
+    """The generated C ``main``'s JSON report (docs/design.md §7)."""
     from . import codegen
 
-    controller = make_controller(name)
+    controller = make_controller(name, params)
     assert isinstance(controller, Exporting)
-    codegen.write_package(controller.export(problem), out)
-    result = subprocess.run([str(out / "rti_main")], capture_output=True, text=True, timeout=600)
-    found = json.loads(result.stdout)  # one JSON object: docs/design.md §7
-    return found["feedback_median_s"] * 1e6, found["feedback_p99_s"] * 1e6, found["prepare_median_s"] * 1e6
+    with tempfile.TemporaryDirectory() as folder:
+        codegen.write_package(controller.export(problem), Path(folder))
+        result = subprocess.run([str(Path(folder) / "rti_main")], capture_output=True, text=True, timeout=600)
+    return json.loads(result.stdout)
 
 
-def run_bench(horizons: Sequence[int] = (10, 20, 50), steps: int = 300, warmup: int = 20,
-              c_main: bool = True, progress=print) -> list[BenchRow]:
-    """Time every solver at every horizon (see the module docstring)."""
-    rows = []
+def _c_main_row(Np: int, label: str, report: dict[str, Any], rms_mm: float | None) -> BenchRow:
+    return BenchRow(Np, label, report["total_median_s"] * 1e6, report["total_p99_s"] * 1e6,
+                    report["feedback_median_s"] * 1e6, report["prepare_median_s"] * 1e6, rms_mm=rms_mm)
+
+
+def _runs(Np: int, compiled: bool) -> list[tuple[str, str, dict[str, Any]]]:
+    """(label, controller, controller params) of the closed-loop rows at horizon Np."""
+    return [run for run in _all_runs(Np) if compiled or not run[2].get("compiled")]
+
+
+def _all_runs(Np: int) -> list[tuple[str, str, dict[str, Any]]]:
+    dense = Np <= LARGEST_DENSE_NP
+    runs: list[tuple[str, str, dict[str, Any]]] = [("ipopt", "nmpc", {}), ("fatrop", "nmpc", {"solver": "fatrop"})]
+    if dense:
+        runs.append(("sqp-qrqp (C lib)", "nmpc", {"solver": "sqp-qrqp", "compiled": True}))
+    runs += [("rti riccati (Python)", "nmpc-rti", {}), ("rti riccati (C lib)", "nmpc-rti", {"compiled": True})]
+    if dense:
+        runs += [("rti condensed (Python)", "nmpc-rti", {"structure": "condensed"}),
+                 ("rti condensed (C lib)", "nmpc-rti", {"structure": "condensed", "compiled": True})]
+    runs += [("dyn rti riccati (Python)", "nmpc-dyn", {}), ("dyn rti riccati (C lib)", "nmpc-dyn", {"compiled": True})]
+    if dense:
+        runs += [("lmpc-thetaref", "lmpc-thetaref", {}), ("lmpc-qp (Python)", "lmpc-qp", {}),
+                 ("lmpc-qp (C)", "lmpc-qp", {"compiled": True})]
+    return runs
+
+
+def run_bench(horizons: Sequence[int] = (10, 20, 50, 100), steps: int = 300, warmup: int = 20,
+              c_main: bool = True, progress: Callable[[str], None] = print, ekf_steps: int = 5000,
+              compiled: bool = True) -> list[BenchRow]:
+    """Time every solver at every horizon, then the EKF (see the module docstring).
+
+    ``compiled=False`` skips every row that needs a C compiler (the C libraries and the C mains).
+    """
+    rows: list[BenchRow] = []
     for Np in horizons:
-        problem = configure(load_problem("sine"), "nmpc", {"horizon.Np": Np, "horizon.Nc": Np - 1, "steps": steps})
-        results = {}
-        runs: list[tuple[str, str, dict]] = [
-            ("ipopt", "nmpc", {}),
-            ("sqp-qrqp (C)", "nmpc", {"solver": "sqp-qrqp", "compiled": True}),
-            ("rti (Python)", "nmpc-rti", {}),
-            ("rti (C lib)", "nmpc-rti", {"compiled": True}),
-            ("dyn rti (Python)", "nmpc-dyn", {}),
-            ("dyn rti (C lib)", "nmpc-dyn", {"compiled": True}),
-        ]
-        for label, name, params in runs:
+        settings = {"horizon.Np": Np, "horizon.Nc": Np - 1, "steps": steps}
+        measured: dict[str, _Measured] = {}
+        for label, name, params in _runs(Np, compiled):
             started = time.perf_counter()
-            results[label] = _closed_loop(problem, name, params, warmup)
+            # Each controller family's own horizon and weights, then the bench's horizon.
+            problem = configure(load_problem("sine"), name, settings)
+            measured[label] = _closed_loop(problem, name, params, warmup)
             progress(f"Np={Np} {label}: {time.perf_counter() - started:.1f} s (including any code generation)")
-        ipopt_median = _stats(results["ipopt"][0])[0]
-        for label, (times, rms, preparation) in results.items():
-            median, p99 = _stats(times)
-            rows.append(BenchRow(Np, label, median, p99, ipopt_median / median, rms, preparation))
-        if c_main:
-            for label, name in (("rti", "nmpc-rti"), ("dyn rti", "nmpc-dyn")):
-                with tempfile.TemporaryDirectory() as folder:
-                    median, p99, preparation = _c_main(problem, Path(folder), name)
-                rms = results[f"{label} (C lib)"][1]  # the same generated code and plant
-                rows.append(BenchRow(Np, f"{label} (C main)", median, p99, ipopt_median / median, rms, preparation))
-                progress(f"Np={Np} {label} (C main): done")
+        c_mains: dict[str, BenchRow] = {}
+        if c_main and compiled:
+            for prefix, name, params in [("rti riccati", "nmpc-rti", {}),
+                                         ("rti condensed", "nmpc-rti", {"structure": "condensed"}),
+                                         ("dyn rti riccati", "nmpc-dyn", {})]:
+                if "condensed" in prefix and Np > LARGEST_DENSE_NP:
+                    continue
+                for suffix, extra in (("", {}), (", bound active", BOUND_ACTIVE)):
+                    if extra and "dyn" in prefix:
+                        continue
+                    problem = configure(load_problem("sine"), name, {**settings, **extra, "steps": max(steps, 1000)})
+                    label = f"{prefix} (C main{suffix})"
+                    report = _c_main(problem, name, params)
+                    lib = measured.get(f"{prefix} (C lib)")
+                    c_mains[label] = _c_main_row(Np, label, report, lib.rms_mm if lib and not extra else None)
+                    progress(f"Np={Np} {label}: done ({report['bounded_qp_steps']} bounded QP steps)")
+        ipopt = float(np.median(measured["ipopt"].step))
+        for label, m in measured.items():
+            median, p99 = _stats(m.step)
+            main = c_mains.get(label.replace("(Python)", "(C main)").replace("(C lib)", "(C main)"))
+            rows.append(BenchRow(
+                Np, label, median, p99,
+                float(np.median(m.feedback)) * 1e6 if m.feedback is not None else None,
+                float(np.median(m.prepare)) * 1e6 if m.prepare is not None else None,
+                ipopt * 1e6 / median, median / main.step_median_us if main else None, m.rms_mm))
+        for row in c_mains.values():
+            rows.append(BenchRow(row.Np, row.solver, row.step_median_us, row.step_p99_us, row.feedback_median_us,
+                                 row.prepare_median_us, ipopt * 1e6 / row.step_median_us, 1.0, row.rms_mm))
+    rows += _ekf_rows(ekf_steps)
+    progress("EKF: done")
     return rows
+
+
+def _ekf_rows(steps: int) -> list[BenchRow]:
+    from .estimation.kalman import time_steps
+
+    labels = {"python": "ekf reference (numpy)", "generated": "ekf generated"}
+    return [BenchRow(None, labels[name], *_stats(times[100:])) for name, times in time_steps(steps).items()]
 
 
 def table(rows: Sequence[BenchRow]) -> str:
     """The Markdown table of :func:`run_bench`."""
-    lines = ["| Np | solver | median [µs] | p99 [µs] | IPOPT ÷ this | RMS error [mm] | RTI preparation [µs] |",
-             "|---:|---|---:|---:|---:|---:|---:|"]
+    def number(value: float | None, digits: int = 1) -> str:
+        return "—" if value is None else f"{value:.{digits}f}"
+
+    lines = ["| Np | solver | step median [µs] | step p99 [µs] | feedback [µs] | prepare [µs] | IPOPT ÷ this | "
+             "÷ C main | RMS error [mm] |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        prep = f"{r.preparation_us:.1f}" if r.preparation_us is not None else "—"
-        lines.append(f"| {r.Np} | {r.solver} | {r.median_us:.1f} | {r.p99_us:.1f} | {r.ratio_to_ipopt:.1f} | "
-                     f"{r.rms_mm:.4f} | {prep} |")
+        lines.append(f"| {r.Np if r.Np is not None else '—'} | {r.solver} | {r.step_median_us:.1f} | "
+                     f"{r.step_p99_us:.1f} | {number(r.feedback_median_us)} | {number(r.prepare_median_us)} | "
+                     f"{number(r.ratio_to_ipopt)} | {number(r.ratio_to_c_main, 2)} | {number(r.rms_mm, 4)} |")
     return "\n".join(lines)

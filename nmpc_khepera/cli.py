@@ -148,11 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_problem_options(codegen)
     codegen.add_argument("--controller", required=True, metavar="NAME", help="nmpc-rti, nmpc-dyn, nmpc or lmpc-qp")
 
-    bench = commands.add_parser("bench", help="time IPOPT, the generated sqpmethod and the RTI side by side")
-    bench.add_argument("--horizons", default="10,20,50", metavar="N,N,...", help="horizons Np (default 10,20,50)")
+    bench = commands.add_parser("bench", help="time IPOPT, fatrop, the RTIs, the linear MPCs and the EKF side by side")
+    bench.add_argument("--horizons", default="10,20,50,100", metavar="N,N,...",
+                       help="horizons Np (default 10,20,50,100)")
     bench.add_argument("--steps", type=_in_range(Range(30, 100_000, integer=True)), default=300,
                        help="closed-loop steps per solver, 30 … 100000 (default 300; 20 warm-up steps are dropped)")
     bench.add_argument("--no-c-main", action="store_true", help="skip building and running the C main")
+    bench.add_argument("--no-compile", action="store_true",
+                       help="skip every compiled row (C libraries and C mains): no C compiler needed")
 
     vision = commands.add_parser("vision-demo",
                                  help="run every detector on rendered frames; annotated PNGs and a table")
@@ -357,7 +360,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         raise ProblemError(expected) from None
     if not horizons or min(horizons) < 1 or max(horizons) > MAX_HORIZON:
         raise ProblemError(expected)
-    rows = run_bench(horizons, args.steps, c_main=not args.no_c_main,
+    rows = run_bench(horizons, args.steps, c_main=not args.no_c_main, compiled=not args.no_compile,
                      progress=lambda line: print(line, file=sys.stderr))
     print(table(rows))
     return 0

@@ -41,7 +41,7 @@ from .interrupts import interrupt_checkpoints
 from .problem import Problem
 
 #: Bumped when the generated code changes shape, so old cache entries are not reused.
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 #: Problem fields the generated solvers never read: labels, the run's start, length and reference (it enters
 #: as a parameter), the plant and its settings, and the raw controller dict (it enters parsed, as params).
 RUN_ONLY_FIELDS = frozenset({"name", "description", "reference", "x0", "steps", "u0", "plant", "mismatch", "ideal",

@@ -56,3 +56,11 @@ class FastFunction:
                 target[:] = np.ravel(value, order="F")
         self._trigger()
         return self._outputs
+
+    def stats(self) -> dict:
+        """The statistics of the last call: for a function wrapping an ``nlpsol``, the inner solver's.
+
+        Inside another function a solver runs on a memory of that function's, so its own
+        ``stats()`` stays empty; the buffer's are those of the call.
+        """
+        return self._buffer.stats()

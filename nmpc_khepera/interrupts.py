@@ -48,6 +48,10 @@ CASADI_OSQP_LIBRARY = Path(ca.__file__).parent / "libosqp.so"
 #: callbacks, so the only exception that can is CasADi's KeyboardInterruptException.
 INTERRUPTED_STATUSES = frozenset({"NonIpopt_Exception_Thrown", "User_Requested_Stop"})
 
+#: fatrop's ``return_flag`` when an evaluation raised; with no callbacks in our NLPs, that is an interrupt
+#: (measured with a SIGINT in CasADi 3.8.2; fatrop documents no name for it).
+FATROP_EXCEPTION_FLAG = 4
+
 #: Messages of errors that an interrupt became inside CasADi or OSQP.
 _INTERRUPT_MESSAGES = ("KeyboardInterrupt", "Problem in osqp_solve")
 
@@ -109,11 +113,21 @@ def solve(solver: ca.Function, arguments: dict,
     except Exception as exc:
         raise_if_interrupt(exc, solver.name())
         raise
-    if stats.get("return_status") in INTERRUPTED_STATUSES:
-        raise KeyboardInterrupt(f"{solver.name()}: interrupted ({stats['return_status']})")
-    if interrupted is not None and interrupted():
-        raise KeyboardInterrupt(f"{solver.name()}: interrupted (in its QP solver)")
+    raise_if_interrupted(stats, solver.name(), interrupted)
     return result, stats
+
+
+def raise_if_interrupted(stats: dict, where: str, interrupted: Callable[[], bool] | None = None) -> None:
+    """Raise KeyboardInterrupt if a solver's ``stats`` (or its inner QP's flag) tell of an interrupt.
+
+    IPOPT reports an exception that escaped into it as a status (:data:`INTERRUPTED_STATUSES`),
+    fatrop as :data:`FATROP_EXCEPTION_FLAG`; OSQP inside sqpmethod sets ``interrupted``.
+    """
+    status = stats.get("return_status")
+    if status in INTERRUPTED_STATUSES or stats.get("fatrop", {}).get("return_flag") == FATROP_EXCEPTION_FLAG:
+        raise KeyboardInterrupt(f"{where}: interrupted ({status})")
+    if interrupted is not None and interrupted():
+        raise KeyboardInterrupt(f"{where}: interrupted (in its QP solver)")
 
 
 @contextlib.contextmanager

@@ -154,11 +154,14 @@ def test_sweep_command_and_its_errors(capsys, in_tmp, tmp_path_factory):
 
 
 def test_bench_command_small(capsys):
-    code, out, err = invoke(capsys, "bench", "--horizons", "4", "--steps", "40", "--no-c-main")
+    code, out, err = invoke(capsys, "bench", "--horizons", "4", "--steps", "40", "--no-compile")
     assert code == 0, err
     rows = [line for line in out.splitlines() if line.startswith("| 4 |")]
-    assert [row.split("|")[2].strip() for row in rows] == ["ipopt", "sqp-qrqp (C)", "rti (Python)", "rti (C lib)",
-                                                          "dyn rti (Python)", "dyn rti (C lib)"]
+    assert [row.split("|")[2].strip() for row in rows] == [
+        "ipopt", "fatrop", "rti riccati (Python)", "rti condensed (Python)", "dyn rti riccati (Python)",
+        "lmpc-thetaref", "lmpc-qp (Python)"]
+    ekf = [line.split("|")[2].strip() for line in out.splitlines() if line.startswith("| — |")]
+    assert ekf == ["ekf reference (numpy)", "ekf generated"]
     code, _, err = invoke(capsys, "bench", "--horizons", "x")
     assert code == 2 and "--horizons" in err
 

@@ -52,8 +52,11 @@ def test_an_interrupt_inside_a_solver_is_raised(kind):
     x = ca.MX.sym("x", 2)
     nlp = {"x": x, "f": (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2 + slow(x)}
     plugin, options = _solver_options(kind, {})
-    hessian = "ipopt.hessian_approximation" if plugin == "ipopt" else "hessian_approximation"
-    solver = ca.nlpsol("slow", plugin, nlp, {**options, hessian: "limited-memory"})
+    # A quasi-Newton Hessian, so the slow objective is not differentiated twice (fatrop has no such option;
+    # this NLP has no stages for it to detect).
+    hessian = {"ipopt": {"ipopt.hessian_approximation": "limited-memory"},
+               "fatrop": {"structure_detection": "none"}}.get(plugin, {"hessian_approximation": "limited-memory"})
+    solver = ca.nlpsol("slow", plugin, nlp, {**options, **hessian})
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as the CLI sets it
     timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
     try:

@@ -1,5 +1,6 @@
 import dataclasses
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -47,6 +48,111 @@ def test_solvers_agree_on_the_first_input():
     np.testing.assert_allclose(inputs["sqp-osqp"], inputs["ipopt"], atol=1e-5)
 
 
+def _cost(controller, x):
+    """The OCP's cost at the controller's plan, with the parameters it solved for at t = 0 from x."""
+    ocp = controller.ocp
+    poses, inputs = controller.preview(0.0, controller.problem.reference)
+    J = ca.Function("J", [ocp.w, ocp.p], [ocp.cost])
+    w = ocp.layout.join(controller.plan.X, controller.plan.U)
+    return float(J(w, ocp.parameters(x, poses, inputs, controller.problem.u0)))
+
+
+def test_fatrop_and_ipopt_agree_from_random_states():
+    """Cold solves from 20 poses about the reference (heading error < π/2): same first input wherever same cost.
+
+    Measured (CasADi 3.8.2): 6 of these 20 land in different local minima, fatrop's the costlier each time, all
+    with a heading error above 1.4 rad (which way to turn); below 1.2 rad the two always agree.
+    """
+    problem = configure(load_problem("sine"), "nmpc", ["horizon.Np=10"])
+    rng = np.random.default_rng(16)
+    start = problem.reference.sample(0.0).pose[0]
+    agree, different = 0, []
+    for _ in range(20):
+        x = start + np.array([*rng.uniform(-0.1, 0.1, 2), rng.uniform(-0.99, 0.99) * np.pi / 2])
+        first, cost = {}, {}
+        for solver in ("ipopt", "fatrop"):
+            controller = make_controller("nmpc", {"solver": solver})
+            controller.reset(problem)
+            command = controller.step(0.0, x, problem.reference)
+            assert command.info.status.value == "ok", (solver, x)
+            first[solver] = controller.plan.U[0]
+            cost[solver] = _cost(controller, x)
+        if abs(cost["fatrop"] - cost["ipopt"]) <= 1e-8 * abs(cost["ipopt"]):
+            np.testing.assert_allclose(first["fatrop"], first["ipopt"], atol=1e-6)
+            agree += 1
+        else:
+            different.append(abs(x[2] - start[2]))
+    print(f"fatrop vs ipopt from 20 random states: {agree} agree, {len(different)} in different local minima "
+          f"(heading errors {np.round(different, 2).tolist()} rad)")
+    assert agree >= 12 and all(error > 1.2 for error in different)
+
+
+def test_fatrop_follows_ipopt_in_closed_loop():
+    inputs = {}
+    for solver in ("ipopt", "fatrop"):
+        problem = configure(load_problem("sine"), "nmpc", [f"controller.solver={solver}", "steps=40"])
+        trajectory, _ = run(problem, "nmpc")
+        assert np.all(trajectory.status[:-1] == "ok")
+        inputs[solver] = np.column_stack([trajectory.v, trajectory.omega])
+    np.testing.assert_allclose(inputs["fatrop"], inputs["ipopt"], atol=1e-5)
+
+
+def test_fatrop_refuses_move_blocking_and_compiling_in_one_line():
+    from nmpc_khepera.errors import ProblemError
+
+    blocked = configure(load_problem("sine"), "nmpc", ["horizon.Np=10", "horizon.Nc=4"])
+    with pytest.raises(ProblemError, match=r"controller.solver=fatrop: needs horizon.Nc = horizon.Np − 1 .*"
+                                           r"got Nc=4 Np=10; valid: horizon.Nc=9 or controller.solver=ipopt") as info:
+        make_controller("nmpc", {"solver": "fatrop"}).reset(blocked)
+    assert "\n" not in str(info.value)
+    problem = configure(load_problem("sine"), "nmpc", ["horizon.Np=10"])
+    with pytest.raises(ProblemError, match="controller.compiled: .* not controller.solver=fatrop; "
+                                           "valid: controller.solver=sqp-qrqp") as info:
+        make_controller("nmpc", {"solver": "fatrop", "compiled": True}).reset(problem)
+    assert "\n" not in str(info.value)
+
+
+def test_ipopt_through_the_fast_call_equals_a_plain_nlpsol_call():
+    """Two steps (a cold start, then the warm start): the plan is what nlpsol gives with dictionary arguments."""
+    from nmpc_khepera.controllers.nmpc import NlpSolver, _solver_options
+
+    problem = configure(load_problem("sine"), "nmpc", ["horizon.Np=10"])
+    controller = make_controller("nmpc")
+    controller.reset(problem)
+    ocp = controller.ocp
+    plugin, options = _solver_options(NlpSolver.IPOPT, {})
+    plain = ca.nlpsol("plain", plugin, {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ocp.constraints}, options)
+    lbg, ubg = ocp.bounds
+    x, u_prev, lam_g = np.array([0.05, 0.03, 0.6]), np.asarray(problem.u0, float), np.zeros(len(lbg))
+    for t in (0.0, 0.03):
+        poses = problem.reference.sample(t + 0.1 * np.arange(11)).pose
+        sample = problem.reference.sample(t + 0.1 * np.arange(10))
+        inputs = np.column_stack([sample.v, sample.omega])
+        X0, U0 = controller.initial_guess(t, x, poses, inputs)
+        result = plain(x0=ocp.layout.join(X0, U0), p=ocp.parameters(x, poses, inputs, u_prev), lbg=lbg, ubg=ubg,
+                       lam_g0=lam_g)
+        assert plain.stats()["success"]
+        command = controller.step(t, x, problem.reference)
+        X, U = ocp.layout.split(np.asarray(result["x"]).ravel())
+        np.testing.assert_allclose(controller.plan.X, X, atol=1e-10)
+        np.testing.assert_allclose(controller.plan.U, U, atol=1e-10)
+        assert command.info.iterations == plain.stats()["iter_count"]
+        u_prev, lam_g = U[0], np.asarray(result["lam_g"]).ravel()
+
+
+@pytest.mark.parametrize("model", ["kinematic", "dynamic"])
+def test_fatrop_and_ipopt_agree_on_both_models(model):
+    problem = configure(load_problem("figure_eight"), "nmpc", ["horizon.Np=8"])
+    x = np.array([0.02, -0.03, 0.9])
+    first = {}
+    for solver in ("ipopt", "fatrop"):
+        controller = make_controller("nmpc", {"solver": solver, "model": model})
+        controller.reset(problem)
+        assert controller.step(0.0, x, problem.reference).info.status.value == "ok"
+        first[solver] = controller.plan.U[0]
+    np.testing.assert_allclose(first["fatrop"], first["ipopt"], atol=1e-6)
+
+
 def test_rti_tracks_the_sine_within_5_percent_of_nmpc():
     rms = {}
     for name in ("nmpc", "nmpc-rti"):
@@ -81,7 +187,7 @@ def test_iteration_limit_with_a_plan_applies_the_shifted_plan():
     controller.step(0.0, x, problem.reference)
     limited = make_controller("nmpc")
     limited.reset(configure(load_problem("sine"), "nmpc", ["solver.ipopt.max_iter=0"]))
-    controller._solver = limited._solver  # inject the failing solver
+    controller._solver, controller._call = limited._solver, limited._call  # inject the failing solver
     for k, t in enumerate((0.01, 0.05, 0.12, 0.25)):
         command = controller.step(t, x, problem.reference)
         assert command.info.status.value == "max_iter"

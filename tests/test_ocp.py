@@ -77,3 +77,27 @@ def test_constraints_are_stage_ordered_with_wheel_bounds():
     assert ocp.constraints.shape[0] == 3 + 4 * 3 + 3 * 2
     assert np.all(upper[~ocp.is_equality] == problem.limits.wheel_speed)
     assert np.all(lower[ocp.is_equality] == 0) and np.all(upper[ocp.is_equality] == 0)
+
+
+def test_constraints_are_laid_out_stage_by_stage_for_fatrop():
+    """g = (X_0 − x̂, then per stage X_{j+1} − F(X_j, U_j) and the wheel rows B U_j for j ≤ Nc), by hand."""
+    problem, ocp = small_ocp()
+    rng = np.random.default_rng(7)
+    w = rng.standard_normal(ocp.layout.n_w) * 0.2
+    x_hat = rng.standard_normal(3) * 0.1
+    p = ocp.parameters(x_hat, np.zeros((5, 3)), np.zeros((4, 2)), np.zeros(2))
+    g = np.asarray(ca.Function("g", [ocp.w, ocp.p], [ocp.constraints])(w, p)).ravel()
+    X, U = ocp.layout.split(w)
+    step = UnicycleModel().step(Discretisation.RK4)
+    expected, kinds = [X[0] - x_hat], [True] * 3
+    for j in range(4):
+        expected.append(X[j + 1] - np.asarray(step(X[j], U[j], problem.prediction_dt)).ravel())
+        kinds += [True] * 3
+        if j <= 2:
+            expected.append(ocp.wheel_matrix @ U[j])
+            kinds += [False] * 2
+    np.testing.assert_allclose(g, np.concatenate(expected), atol=1e-14)
+    np.testing.assert_array_equal(ocp.is_equality, kinds)
+    # The RTI's gaps keep their sign: F(X_j, U_j) − X_{j+1}.
+    gaps = np.asarray(ca.Function("e", [ocp.w, ocp.p], [ocp.equalities])(w, p)).ravel()[3:].reshape(4, 3)
+    np.testing.assert_allclose(gaps, -np.array(expected[1::2]), atol=1e-14)

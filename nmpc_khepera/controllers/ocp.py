@@ -15,6 +15,9 @@ the full NLP and the Gauss–Newton real-time iteration:
 
 Wheel bounds |V_l|, |V_r| ≤ ``limits.wheel_speed`` are the linear
 inequalities −V ≤ W u ≤ V, with W the Jacobian of the CasADi wheel map.
+The NLP's constraints g are laid out stage by stage as fatrop's structure
+detection needs: X_0 − x̂, then for each stage the gap X_{j+1} − F(X_j, U_j)
+followed by the stage's wheel rows.
 
 Two prediction models (:class:`ModelKind`): the kinematic unicycle, and the
 dynamic model of :class:`nmpc_khepera.model.DynamicModel` (``nmpc-dyn``) whose
@@ -201,12 +204,12 @@ class TrackingOcp:
     w: ca.SX
     p: ca.SX
     residual: ca.SX  # stacked least-squares residuals
-    equalities: ca.SX  # X_0 − x̂ and the shooting gaps
+    equalities: ca.SX  # X_0 − x̂ and the shooting gaps F(X_j, U_j) − X_{j+1} (the RTI's sign)
     wheels: ca.SX  # B U_i for i = 0 … Nc
     wheel_matrix: np.ndarray  # B of the bounded wheel quantities B u
     wheel_limit: float
     dynamics: ca.Function
-    constraints: ca.SX  # all of g, stage by stage: X_0 − x̂, then (W U_j, gap_j) for each stage
+    constraints: ca.SX  # all of g, stage by stage: X_0 − x̂, then (X_{j+1} − F(X_j, U_j), W U_j) for each stage
     is_equality: np.ndarray  # which rows of ``constraints`` are equalities
 
     @property
@@ -249,6 +252,11 @@ class TrackingOcp:
         for j in range(Np):
             residuals.append(state_residual(X[j], refs[:, j], weights.state))
             residuals.append(weights.inputs * ca.mtimes(T, U[j] - u_refs[:, j]))
+            x_next = F(X[j], U[j])
+            equalities.append(x_next - X[j + 1])
+            # fatrop's structure detection wants the gap as X_{j+1} − F(X_j, U_j), before the stage's path rows.
+            constraints.append(X[j + 1] - x_next)
+            kinds += [True] * nx
             if j <= Nc:
                 if np.any(weights.increments):
                     residuals.append(weights.increments * ca.mtimes(T, U[j] - previous))
@@ -256,9 +264,6 @@ class TrackingOcp:
                 wheels.append(ca.mtimes(B, U[j]))
                 constraints.append(wheels[-1])
                 kinds += [False] * NU
-            equalities.append(F(X[j], U[j]) - X[j + 1])
-            constraints.append(equalities[-1])
-            kinds += [True] * nx
         residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state))
         p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev)
         return cls(layout, model, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels),

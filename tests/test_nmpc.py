@@ -101,7 +101,7 @@ def test_fatrop_refuses_move_blocking_and_compiling_in_one_line():
     from nmpc_khepera.errors import ProblemError
 
     blocked = configure(load_problem("sine"), "nmpc", ["horizon.Np=10", "horizon.Nc=4"])
-    with pytest.raises(ProblemError, match=r"controller.solver=fatrop: needs horizon.Nc = horizon.Np − 1 .*"
+    with pytest.raises(ProblemError, match=r"controller.solver: fatrop needs horizon.Nc = horizon.Np − 1 .*"
                                            r"got Nc=4 Np=10; valid: horizon.Nc=9 or controller.solver=ipopt") as info:
         make_controller("nmpc", {"solver": "fatrop"}).reset(blocked)
     assert "\n" not in str(info.value)

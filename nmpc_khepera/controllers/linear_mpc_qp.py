@@ -56,8 +56,7 @@ same settings, so the same iterates: the workspace of the solver set up in
 :func:`nmpc_khepera.codegen.load_shared` on first use and cached
 (:mod:`nmpc_khepera.cache`) under a key of the problem's code-relevant
 settings (solver options included), the controller settings, the OSQP
-version and the shim's. :func:`time_feedback` times a controller's feedback
-phase in a closed loop.
+version and the shim's.
 """
 
 from __future__ import annotations
@@ -85,7 +84,6 @@ from ..interrupts import osqp_interrupt_flag
 from ..model import NU, NX, UnicycleModel
 from ..problem import Problem
 from ..references import Reference
-from .base import Controller
 from .linear_kernel import preview_function, symbolic_prediction
 from .linear_mpc import HeadingSource, InputForm, LinearMpcParams, LinearPredictive
 
@@ -416,32 +414,3 @@ class QpLinearMpc(LinearPredictive):
         u = np.array([v, omega])
         self._remember(u)
         return Command(v, omega, SolveInfo(status, iterations, elapsed))
-
-
-def time_feedback(controller: Controller, problem: Problem, skip: int = 10) -> dict[str, float]:
-    """Median and 99th percentile of the feedback phase of ``controller`` in a closed loop of ``problem``, s.
-
-    The loop is :func:`nmpc_khepera.loop.closed_loop` on the problem's plant, which times each phase
-    (``prepare`` runs untimed here, as it would while the robot moves). The first ``skip`` samples
-    (first-call allocations, the first, unprepared matrix) and the stopped ones are left out.
-
-    Returns
-    -------
-    dict
-        ``median_s``, ``p99_s``, ``mean_iterations``, ``samples``.
-
-    Examples
-    --------
-    >>> problem = configure(load_problem("sine"), "lmpc-qp", ["horizon.Np=20"])  # doctest: +SKIP
-    >>> time_feedback(make_controller("lmpc-qp", {"compiled": True}), problem)  # doctest: +SKIP
-    """
-    from ..loop import closed_loop
-    from ..plant import make_plant
-
-    trajectory = closed_loop(problem, controller, make_plant(problem))
-    assert trajectory.timing is not None, "closed_loop times the phases"
-    ran = (trajectory.status != Status.STOPPED.value)[:-1]
-    ran[:skip] = False
-    times = trajectory.timing["feedback_time_s"][:-1][ran]
-    return {"median_s": float(np.median(times)), "p99_s": float(np.percentile(times, 99)),
-            "mean_iterations": float(np.mean(trajectory.iterations[:-1][ran])), "samples": int(times.size)}

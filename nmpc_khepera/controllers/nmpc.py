@@ -311,7 +311,7 @@ class Nmpc(PredictiveBase):
             raise ProblemError("controller.compiled: only sqpmethod with qrqp can be generated, not "
                                "controller.solver=fatrop; valid: controller.solver=sqp-qrqp")
         if Nc != Np - 1:
-            raise ProblemError(f"controller.solver=fatrop: needs horizon.Nc = horizon.Np − 1 (no move blocking), "
+            raise ProblemError(f"controller.solver: fatrop needs horizon.Nc = horizon.Np − 1 (no move blocking), "
                                f"got Nc={Nc} Np={Np}; valid: horizon.Nc={Np - 1} or controller.solver=ipopt")
 
     def initial_guess(self, t: float, x_hat: np.ndarray, poses: np.ndarray,

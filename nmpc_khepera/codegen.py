@@ -143,12 +143,15 @@ def _run_compiler(command: Sequence[str], compiler: str) -> tuple[int, str]:
 
 
 def compile_c(sources: Sequence[Path], output: Path, kind: Output = Output.SHARED,
-              libraries: Sequence[str] = ("daqp",), extra_include: Sequence[Path] = ()) -> Path:
-    """Compile C sources (or objects) with the system compiler, against the casadi wheel's headers and libraries."""
+              libraries: Sequence[str] = ("daqp",), extra_include: Sequence[Path] = (), hidden: bool = False) -> Path:
+    """Compile C sources (or objects) with the system compiler, against the casadi wheel's headers and libraries.
+
+    ``hidden`` hides every symbol but those the sources mark ``__attribute__((visibility("default")))``.
+    """
     compiler = find_compiler()
     include, lib = casadi_paths()
-    command = [compiler, OPTIMISATION, "-fPIC", *map(str, sources), "-o", str(output), f"-I{include}",
-               *(f"-I{d}" for d in extra_include)]
+    command = [compiler, OPTIMISATION, "-fPIC", *(["-fvisibility=hidden"] if hidden else []), *map(str, sources),
+               "-o", str(output), f"-I{include}", *(f"-I{d}" for d in extra_include)]
     if kind is Output.OBJECT:
         command.insert(1, "-c")
     else:
@@ -270,24 +273,6 @@ def load(export: Export) -> list[ca.Function]:
     return load_library(export.key, export.library, export.functions, export.loads)
 
 
-def _compile_hidden(sources: Sequence[Path], output: Path, includes: Sequence[Path],
-                    libraries: Sequence[str]) -> Path:
-    """A shared library of ``sources`` whose symbols are hidden but those marked ``visibility("default")``."""
-    compiler = find_compiler()
-    _, lib = casadi_paths()
-    command = [compiler, OPTIMISATION, "-fPIC", "-shared", "-fvisibility=hidden", *map(str, sources), "-o",
-               str(output), *(f"-I{d}" for d in includes), f"-L{lib}", *(f"-l{name}" for name in libraries), "-lm",
-               f"-Wl,-rpath,{lib}"]
-    returncode, errors = _run_compiler(command, compiler)
-    if returncode != 0:
-        last = (errors.strip().splitlines() or ["(no output)"])[-1]
-        raise CodegenError(f"codegen: {_compiler_label(compiler)} failed on the generated {output.name} "
-                           f"(exit {returncode}): {last}")
-    if not output.is_file():
-        raise CodegenError(f"codegen: {_compiler_label(compiler)} exited 0 but wrote no {output.name}")
-    return output
-
-
 def load_shared(export: Export) -> ctypes.CDLL:
     """The cached ``lib<library>.so`` of an :class:`Export` with its own generator (``sources``: OSQP's), via ctypes.
 
@@ -314,7 +299,7 @@ def load_shared(export: Export) -> ctypes.CDLL:
                   file=sys.stderr)
             generated = sources(library.parent)
             checkpoint()
-            _compile_hidden(generated.c_files, library, generated.includes, export.libraries)
+            compile_c(generated.c_files, library, Output.SHARED, export.libraries, generated.includes, hidden=True)
 
     with cached_library(export.key, f"lib{name}.so", compile_into) as library:
         try:

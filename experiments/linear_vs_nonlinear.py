@@ -11,6 +11,12 @@ Run with ``nmpc-khepera sweep linear_vs_nonlinear --workers 2 --report``
 
 Every cell of the report comes from these runs: groups are (scenario, plant),
 labels are "controller sSEED".
+
+Each family is compared as it is meant to be used: θ_ref is undefined at a
+point target, so there the linear MPC is ``lmpc-thetameas`` (measured θ with
+the §8 on-line trajectory generator); the θ_ref variants and the trajectory
+trackers (``kanayama``, ``dfl``) refuse point targets and are written as
+``not_applicable`` rows, not run.
 """
 
 from typing import Any
@@ -20,8 +26,10 @@ from nmpc_khepera.controllers.ebcuf import TimeBase
 from nmpc_khepera.problem import PlantKind, load_problem
 from nmpc_khepera.sweep import Experiment, RunSpec, main
 
-#: Controllers on every scenario; EBCUF case C only on fixed targets, ebcuf-track only on moving ones.
-CONTROLLERS = ("lmpc-thetaref", "lmpc-du", "lmpc-qp", "nmpc", "nmpc-rti", "nmpc-dyn", "kanayama", "dfl")
+#: Controllers on every scenario (those refusing a point target are not_applicable rows there);
+#: EBCUF case C only on fixed targets, ebcuf-track only on moving ones.
+CONTROLLERS = ("lmpc-thetaref", "lmpc-thetameas", "lmpc-du", "lmpc-qp", "nmpc", "nmpc-rti", "nmpc-dyn", "kanayama",
+               "dfl")
 #: (name, problem, extra changes)
 SCENARIOS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     *((f"point_{case}", "point_to_point", {"x0": x0}) for case, x0 in thesis.INITIAL_STATES.items()),
@@ -72,7 +80,7 @@ EXPERIMENT = Experiment(
 REDUCED = Experiment(
     name="linear_vs_nonlinear_reduced",
     description="reduced comparison for the demo: 2 scenarios, ideal plant and 120 ms twin, 3 seeds",
-    runs=grid(controllers=("lmpc-thetaref", "nmpc-rti", "nmpc-dyn", "kanayama"),
+    runs=grid(controllers=("lmpc-thetaref", "lmpc-thetameas", "nmpc-rti", "nmpc-dyn", "kanayama"),
               scenarios=(SCENARIOS[0], SCENARIOS[5]), plants=PLANTS[:2], seeds=(0, 1, 2), duration=8.0),
 )
 

@@ -14,6 +14,7 @@ class Status(enum.Enum):
     MAX_ITER = "max_iter"
     FALLBACK = "fallback"  # the controller failed; a safe command was used instead
     STOPPED = "stopped"  # the robot was commanded to stand still
+    DIVERGED = "diverged"  # the run diverged (nmpc_khepera.divergence): stopped, the controller no longer called
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,9 @@
 Writes into ``out/``:
 
 * ``all_controllers/``: one group per problem with every registered controller
-  overlaid (figures, per-run trajectory CSVs, ``results.csv``);
+  overlaid (figures, per-run trajectory CSVs, ``results.csv``); a controller
+  that refuses the problem (a θ_ref MPC or a tracker at a point target) is a
+  ``not_applicable`` row there, not a run;
 * ``sweep-thesis_mpc/``: thesis Tables 2–6 (Fig. 14–23);
 * ``sweep-mpc_mismatch/``: the linear MPC family under a plant–model mismatch;
 * ``sweep-thesis_ebcuf/``: the EBCUF tables and the sampled boundary;
@@ -28,7 +30,10 @@ DEMO_EXPERIMENTS = ("thesis_mpc", "mpc_mismatch", "thesis_ebcuf", "twin_experime
 
 
 def controller_grid() -> Experiment:
-    """Every registered controller on every built-in problem, grouped by problem."""
+    """Every registered controller on every built-in problem, grouped by problem.
+
+    Pairs the registry refuses stay in the grid: the sweep writes them as ``not_applicable`` rows.
+    """
     runs = tuple(
         RunSpec(name, problem.name, name, group=problem.name) for problem in list_problems() for name in CONTROLLERS
     )

@@ -43,6 +43,7 @@ from scipy.integrate import solve_ivp
 
 from .command import Command, Status
 from .controllers import make_controller
+from .divergence import DivergenceWatch
 from .errors import ProblemError
 from .interfaces import Controller, MeasuringPlant, Plant
 from .interrupts import interrupt_checkpoints
@@ -147,6 +148,8 @@ class LoopCounts:
     deadline_misses: int = 0
     samples_without_estimate: int = 0
     fallbacks: int = 0
+    #: When the loop found the run diverged and stopped it, s (None if never).
+    diverged_at_s: float | None = None
 
 
 def closed_loop(problem: Problem, controller: Controller, plant: Plant,
@@ -197,6 +200,8 @@ def drive_into(problem: Problem, controller: Controller, side: PlantSide, sensin
     """:func:`drive`, recording into ``recorder`` as it goes (kept by the caller on a fault)."""
     steps, dt = problem.steps, problem.dt
     reference = problem.reference
+    watch = DivergenceWatch(problem)
+    reference_poses = reference.pose(dt * np.arange(steps)) if steps else np.zeros((0, 3))  # once, not per sample
     controller.reset(problem)
     sensing.reset()
     side.reset(problem.x0)
@@ -208,7 +213,14 @@ def drive_into(problem: Problem, controller: Controller, side: PlantSide, sensin
             truth = side.truth()
             sensed = sensing.sense(now, truth)
             feedback_s = prepare_s = 0.0
-            if not sensed.usable:
+            known = truth if truth is not None else (sensed.estimate.pose if sensed.estimate is not None else None)
+            if watch.check(t, known, reference_poses[k]):
+                if counts.diverged_at_s is None:
+                    counts.diverged_at_s = watch.diverged_at_s
+                    log.warning("t=%.3f s: the run diverged (%s); stopping the robot for the rest of the run",
+                                t, watch.reason)
+                command = Command.stop(Status.DIVERGED)
+            elif not sensed.usable:
                 if k:
                     log.warning("t=%.3f s: no recent camera measurement; stopping the robot", t)
                 counts.samples_without_estimate += 1
@@ -224,9 +236,10 @@ def drive_into(problem: Problem, controller: Controller, side: PlantSide, sensin
                     counts.fallbacks += 1
                     command = Command.stop(Status.FALLBACK, feedback_s)
             written = side.send(command, dt)
-            started = time.perf_counter()
-            controller.prepare(t + dt)  # while the robot moves: the next sample's work without x̂
-            prepare_s = time.perf_counter() - started
+            if not watch.diverged:
+                started = time.perf_counter()
+                controller.prepare(t + dt)  # while the robot moves: the next sample's work without x̂
+                prepare_s = time.perf_counter() - started
             applied = side.complete()
             sensing.sent(applied.wheels, dt)
             if side.overrun_s > 0:
@@ -239,7 +252,7 @@ def drive_into(problem: Problem, controller: Controller, side: PlantSide, sensin
                 "latency_s": written - sensed.taken_at})
             if progress is not None:
                 progress(k + 1, steps)
-    recorder.finish(side.truth())
+    recorder.finish(side.truth(), Status.DIVERGED if watch.diverged else Status.STOPPED)
 
 
 class Recorder:
@@ -269,13 +282,15 @@ class Recorder:
         self.applied[k] = wheels
         self.solve_times[k] = command.info.solve_time_s or timing["feedback_time_s"]
         self.iterations[k] = command.info.iterations
-        self.statuses[k] = command.info.status.value if sensed.usable else Status.STOPPED.value
+        diverged = command.info.status is Status.DIVERGED
+        self.statuses[k] = command.info.status.value if sensed.usable or diverged else Status.STOPPED.value
         for name, value in timing.items():
             self.timing[name][k] = value
         self.rows = k + 1
 
-    def finish(self, truth) -> None:
-        """The last row: the pose the run ended in, the robot stopped."""
+    def finish(self, truth, status: Status = Status.STOPPED) -> None:
+        """The last row: the pose the run ended in, the robot stopped (``status``: ``diverged`` after a divergence)."""
+        self.statuses[self.rows] = status.value
         if truth is not None:
             self.states[self.rows] = truth
         else:  # a real robot: the last estimate stands for it

@@ -2,16 +2,48 @@
 
 from __future__ import annotations
 
+import enum
+
 import numpy as np
 
 from .command import Status
-from .model import AXLE_LENGTH_M, wrap_angle
+from .model import AXLE_LENGTH_M, SPEED_UNIT_M_S, wrap_angle
 from .trajectory import Trajectory
+from .world import BODY_RADIUS_M, Arena
 
 #: Timing metrics, left out when runs are compared for equality: the solve times depend on the machine.
 #: Every ``*_time_*`` key counts as timing, also the (simulated) settling time.
 TIMING_KEYS = ("solve_time_median_s", "solve_time_p99_s", "solve_time_max_s", "settling_time_s",
                "feedback_time_median_s", "feedback_time_p99_s", "prepare_time_median_s", "prepare_time_p99_s")
+
+
+def wheel_sign_changes(trajectory: Trajectory, window_s: float = 2.0) -> int:
+    """Sign changes of the applied integer wheel commands over the last ``window_s`` s, both wheels summed.
+
+    Each wheel's applied speed (``v_left_applied``, ``v_right_applied``, m/s)
+    is rounded to units of :data:`~nmpc_khepera.model.SPEED_UNIT_M_S` (8 mm/s);
+    zeros are dropped, and a change counts where two consecutive non-zero
+    values differ in sign. A robot at rest whose commanded ω flickers below one
+    quantum therefore counts none; a wheel going +1, 0, −1 counts one.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+    window_s : float
+        The window at the end of the run, s: the samples with t ≥ t_N − ``window_s``.
+
+    Returns
+    -------
+    int
+        The number of sign changes, left wheel plus right wheel.
+    """
+    window = trajectory.t >= trajectory.t[-1] - window_s
+    total = 0
+    for applied in (trajectory.v_left_applied, trajectory.v_right_applied):
+        units = np.rint(np.asarray(applied, dtype=float)[window] / SPEED_UNIT_M_S)
+        signs = np.sign(units[np.isfinite(units) & (units != 0)])
+        total += int(np.sum(signs[1:] != signs[:-1]))
+    return total
 
 
 def tracking_errors(trajectory: Trajectory) -> dict[str, np.ndarray]:
@@ -69,28 +101,191 @@ def settling_time(t: np.ndarray, position: np.ndarray, band: float = SETTLING_BA
     return float(t[last + 1]) if last + 1 < len(t) else float("inf")
 
 
-def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
-                    wheel_limit: float = float("inf"), pose_source: str = "truth") -> dict:
-    """The ``metrics.json`` object of a run.
+class Outcome(enum.Enum):
+    """How a run ended, in one word: ``metrics.json``'s ``outcome`` (its value is written).
 
-    "Tail" is the second half of the run (t ≥ t_N / 2). Solve-time statistics
-    cover the samples where the controller ran (not the final stop).
-    ``wheel_limit_exceeded_steps`` counts commands with a wheel faster than
-    ``wheel_limit`` (beyond a relative 1e-9). ``control_effort`` is
-    ∫ v² + (L ω / 2)² dt, the mean squared wheel speed's integral (m²/s);
-    ``omega_sign_changes_last_2s`` measures chatter near the end.
-    ``pose_source`` says what the errors are measured from: ``truth`` (a
-    simulation, an emulated robot) or ``estimate`` (a real robot, where only
-    the camera's estimate is known). The loop's phase times, where recorded,
-    give ``feedback_time_*`` and ``prepare_time_*`` (median, p99, over the
-    samples the controller ran).
+    ``DIVERGED``: the loop found it diverged and stopped it (a status ``diverged``,
+    :mod:`nmpc_khepera.divergence`). ``COLLISION``: the body touched a wall of the
+    arena. ``REACHED``: a point target reached and held (:func:`reached`).
+    ``TRACKING``: bounded, not at a point target, or following a trajectory.
+    ``NOT_APPLICABLE``: written by sweeps for a controller/problem pair that does not
+    apply (no run); :func:`outcome` never returns it.
+    """
+
+    REACHED = "reached"
+    TRACKING = "tracking"
+    DIVERGED = "diverged"
+    COLLISION = "collision"
+    NOT_APPLICABLE = "not_applicable"
+
+
+#: A point target is reached within this distance, m (and ``time_to_5mm_s`` uses it) …
+REACHED_WITHIN_M = 0.005
+#: … with the robot at rest for at least this long before the end of the run, s.
+REACHED_AT_REST_S = 1.0
+#: The tighter band of ``time_to_1mm_s``, m.
+FINE_BAND_M = 0.001
+#: A body this close to a wall (or past it) touches it, m (as :func:`nmpc_khepera.world.contact`).
+CONTACT_TOLERANCE_M = 1e-9
+
+
+def is_point_target(trajectory: Trajectory, reference_kind: str | None = None) -> bool:
+    """Whether the run's reference is a point target.
+
+    ``reference_kind`` (``Problem.reference.kind``) decides when given; without
+    it, a reference that never moves (x_ref, y_ref constant, v_ref = ω_ref = 0)
+    is taken for a point.
+    """
+    if reference_kind is not None:
+        return reference_kind == "point"
+    return bool(np.ptp(trajectory.x_ref) == 0 and np.ptp(trajectory.y_ref) == 0
+                and not np.any(trajectory.v_ref) and not np.any(trajectory.omega_ref))
+
+
+def at_rest(trajectory: Trajectory) -> np.ndarray:
+    """Per row, whether the applied wheel speeds are both below one speed quantum (8 mm/s) in magnitude."""
+    return ((np.abs(trajectory.v_left_applied) < SPEED_UNIT_M_S)
+            & (np.abs(trajectory.v_right_applied) < SPEED_UNIT_M_S))
+
+
+def reached(trajectory: Trajectory, position: np.ndarray | None = None) -> bool:
+    """Whether the run reached its (point) target and stayed there, at rest, for the last second.
+
+    True when there is a row k such that from it to the end every position error is below
+    :data:`REACHED_WITHIN_M` and every applied wheel speed below one quantum
+    (:func:`at_rest`), and t_N − t_k ≥ :data:`REACHED_AT_REST_S`.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+    position : ndarray, optional
+        The position errors, m (by default from :func:`tracking_errors`).
+
+    Returns
+    -------
+    bool
+    """
+    if position is None:
+        position = tracking_errors(trajectory)["position"]
+    good = (position < REACHED_WITHIN_M) & at_rest(trajectory)
+    bad = np.flatnonzero(~good)
+    first = bad[-1] + 1 if bad.size else 0
+    if first >= len(trajectory):
+        return False
+    return bool(trajectory.t[-1] - trajectory.t[first] >= REACHED_AT_REST_S - 1e-9)
+
+
+def touched_wall(trajectory: Trajectory, arena: Arena | None, radius: float = BODY_RADIUS_M) -> bool:
+    """Whether the body (a disc of ``radius``, m) touched or crossed a wall of ``arena`` at any recorded pose.
+
+    Computed from the poses, as :func:`nmpc_khepera.world.contact` would find them:
+    the centre within :data:`CONTACT_TOLERANCE_M` of one body radius from a wall, or
+    beyond. Always False without an arena; rows with an unknown (NaN) pose do not count.
+    """
+    if arena is None:
+        return False
+    x, y = trajectory.x, trajectory.y
+    with np.errstate(invalid="ignore"):
+        touching = ((x - (arena.x_min + radius) <= CONTACT_TOLERANCE_M)
+                    | ((arena.x_max - radius) - x <= CONTACT_TOLERANCE_M)
+                    | (y - (arena.y_min + radius) <= CONTACT_TOLERANCE_M)
+                    | ((arena.y_max - radius) - y <= CONTACT_TOLERANCE_M))
+    return bool(np.any(touching))
+
+
+def outcome(trajectory: Trajectory, reference_kind: str | None = None, arena: Arena | None = None) -> Outcome:
+    """The run's :class:`Outcome`, the first that holds of: diverged, collision, reached, tracking.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+    reference_kind : str, optional
+        ``Problem.reference.kind``; see :func:`is_point_target` without it.
+    arena : Arena, optional
+        ``Problem.arena``; None (an open table): no collision.
+
+    Returns
+    -------
+    Outcome
+        ``DIVERGED`` if any row has status ``diverged``; ``COLLISION`` if the body
+        touched a wall (:func:`touched_wall`); for a point target ``REACHED`` if
+        :func:`reached`, else ``TRACKING``; ``TRACKING`` for a trajectory.
+    """
+    if np.any(trajectory.status.astype(str) == Status.DIVERGED.value):
+        return Outcome.DIVERGED
+    if touched_wall(trajectory, arena):
+        return Outcome.COLLISION
+    if is_point_target(trajectory, reference_kind) and reached(trajectory):
+        return Outcome.REACHED
+    return Outcome.TRACKING
+
+
+def path_length(trajectory: Trajectory) -> float:
+    """The length of the path driven, m: the sum of |Δ(x, y)| between consecutive rows."""
+    return float(np.sum(np.hypot(np.diff(trajectory.x), np.diff(trajectory.y))))
+
+
+def wheel_effort(trajectory: Trajectory) -> float:
+    """∫ (V_l² + V_r²) dt of the applied wheel speeds, m²/s (row k's speeds held from t_k to t_(k+1))."""
+    squares = trajectory.v_left_applied[:-1] ** 2 + trajectory.v_right_applied[:-1] ** 2
+    return float(np.sum(squares * np.diff(trajectory.t)))
+
+
+def _time_in_band(t: np.ndarray, position: np.ndarray, band: float) -> float | None:
+    """:func:`settling_time` with None for "never"."""
+    time = settling_time(t, position, band)
+    return time if np.isfinite(time) else None
+
+
+def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
+                    wheel_limit: float = float("inf"), pose_source: str = "truth",
+                    reference_kind: str | None = None, arena: Arena | None = None) -> dict:
+    """The ``metrics.json`` object of a run (docs/design.md §6.5).
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+    problem, controller, plant : str
+        Names, written as they are.
+    dt : float
+        The sample time, s.
+    wheel_limit : float
+        ``wheel_limit_exceeded_steps`` counts commands with a wheel faster than
+        this (beyond a relative 1e-9), m/s.
+    pose_source : str
+        What the errors are measured from: ``truth`` (a simulation, an emulated
+        robot) or ``estimate`` (a real robot, where only the camera's estimate is known).
+    reference_kind : str, optional
+        ``Problem.reference.kind``: ``point`` gets the point-target metrics
+        (:func:`is_point_target` decides without it).
+    arena : Arena, optional
+        ``Problem.arena``, for ``outcome``'s ``collision``.
+
+    Returns
+    -------
+    dict
+        "Tail" is the second half of the run (t ≥ t_N / 2). Solve-time
+        statistics cover the samples where the controller ran (not ``stopped``
+        or ``diverged``). ``outcome`` is an :class:`Outcome` value
+        (:func:`outcome`). ``control_effort`` is ∫ v² + (L ω / 2)² dt of the
+        commands, ``effort_m2_s`` ∫ V_l² + V_r² dt of the applied wheel speeds
+        (:func:`wheel_effort`), both m²/s. ``wheel_sign_changes_last_2s``
+        (:func:`wheel_sign_changes`) measures chatter near the end,
+        ``path_length_m`` (:func:`path_length`) the distance driven. For a
+        point target: ``reached`` (:func:`reached`), ``time_to_5mm_s`` and
+        ``time_to_1mm_s``, the time after which the position error stays below
+        5 mm, 1 mm (None if it never does); these three are None for a
+        trajectory. The loop's phase times, where recorded, give
+        ``feedback_time_*`` and ``prepare_time_*`` (median, p99, over the
+        samples the controller ran).
     """
     errors = tracking_errors(trajectory)
     position = errors["position"]
     tail = trajectory.t >= trajectory.t[-1] / 2
-    solved = trajectory.status != Status.STOPPED.value
+    status = trajectory.status.astype(str)
+    solved = (status != Status.STOPPED.value) & (status != Status.DIVERGED.value)
     solve_times = trajectory.solve_time_s[solved] if solved.any() else np.zeros(1)
-    statuses, counts = np.unique(trajectory.status.astype(str), return_counts=True)
+    statuses, counts = np.unique(status, return_counts=True)
     phases: dict[str, float | None] = {}
     for phase in ("feedback", "prepare"):
         values = np.zeros(0) if trajectory.timing is None else trajectory.timing[f"{phase}_time_s"][:-1][solved[:-1]]
@@ -98,18 +293,24 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         # null where the loop did not time the phase (a trajectory read from elsewhere)
         phases[f"{phase}_time_median_s"] = float(np.median(values)) if values.size else None
         phases[f"{phase}_time_p99_s"] = float(np.percentile(values, 99)) if values.size else None
+    point = is_point_target(trajectory, reference_kind)
     return {
         "problem": problem,
         "controller": controller,
         "plant": plant,
         "steps": len(trajectory) - 1,
         "dt": dt,
+        "outcome": outcome(trajectory, reference_kind, arena).value,
         "rms_position_error_m": float(np.sqrt(np.mean(position**2))),
         "max_position_error_m": float(np.max(position)),
         "final_position_error_m": float(position[-1]),
         "final_heading_error_rad": float(errors["theta"][-1]),
         "final_lateral_error_m": float(errors["lateral"][-1]),
         "rms_position_error_tail_m": float(np.sqrt(np.mean(position[tail] ** 2))),
+        "reached": reached(trajectory, position) if point else None,
+        "time_to_5mm_s": _time_in_band(trajectory.t, position, REACHED_WITHIN_M) if point else None,
+        "time_to_1mm_s": _time_in_band(trajectory.t, position, FINE_BAND_M) if point else None,
+        "path_length_m": path_length(trajectory),
         "solve_time_median_s": float(np.median(solve_times)),
         "solve_time_p99_s": float(np.percentile(solve_times, 99)),
         "solve_time_max_s": float(np.max(solve_times)),
@@ -118,8 +319,8 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         "settling_time_s": settling_time(trajectory.t, position),
         "control_effort": float(np.sum((trajectory.v[:-1] ** 2 + (AXLE_LENGTH_M / 2 * trajectory.omega[:-1]) ** 2)
                                        * np.diff(trajectory.t))),
-        "omega_sign_changes_last_2s": int(np.sum(np.diff(np.sign(trajectory.omega[(trajectory.t >=
-                                                                               trajectory.t[-1] - 2.0)][:-1])) != 0)),
+        "effort_m2_s": wheel_effort(trajectory),
+        "wheel_sign_changes_last_2s": wheel_sign_changes(trajectory),
         "wheel_speed_limit_m_s": float(wheel_limit),
         "wheel_limit_exceeded_steps": int(np.sum(
             np.maximum(np.abs(trajectory.v_left), np.abs(trajectory.v_right)) > wheel_limit * (1 + 1e-9))),

@@ -155,9 +155,13 @@ def _replace(scratch: Path, target: Path, option: str) -> None:
 
 def run_metrics(problem: Problem, controller: str, trajectory: Trajectory, plant: str | None = None,
                 pose_source: str = "truth") -> dict:
-    """The metrics object of a run of ``problem`` with ``controller`` (on ``plant``, default the problem's)."""
+    """The metrics object of a run of ``problem`` with ``controller`` (on ``plant``, default the problem's).
+
+    The problem's reference kind and arena give the per-task metrics and ``outcome`` (§6.5).
+    """
     return compute_metrics(trajectory, problem.name, controller, plant or problem.plant.value, problem.dt,
-                           problem.limits.wheel_speed, pose_source)
+                           problem.limits.wheel_speed, pose_source, reference_kind=problem.reference.kind,
+                           arena=problem.arena)
 
 
 def write_run(directory: Path, trajectory: Trajectory, metrics: dict, title: str) -> None:

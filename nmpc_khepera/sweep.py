@@ -11,6 +11,10 @@ The sweep validates every run first, runs them (in worker processes when
   and ``<group>/<label>.csv``: each run's ``trajectory.csv``;
 * ``summary.md``: a table of RMS and final errors per group (also printed).
 
+A run whose controller does not apply to its problem (a θ_ref MPC or a
+tracker at a point target: the registry's ``refuses``) is not run: it is a
+row with ``outcome = "not_applicable"`` and the reason, without a trajectory.
+
 Results do not depend on the number of workers: every run is deterministic
 and rows are written in the experiment's order.
 """
@@ -25,6 +29,7 @@ import hashlib
 import json
 import logging
 import multiprocessing
+import re
 import shutil
 import signal
 import sys
@@ -35,9 +40,10 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 from . import jsonio
 from .catalog import Catalog
-from .controllers import checked_controller, configure
+from .controllers import NotApplicableError, checked_controller, configure
 from .errors import NmpcKheperaError, ProblemError
 from .loop import run
+from .metrics import Outcome
 from .output import atomic_directory, check_output, markdown_table, run_metrics
 from .plotting import plot_all
 from .problem import Problem, load_problem
@@ -117,11 +123,31 @@ EXPERIMENTS = Catalog("nmpc_khepera.builtin_experiments", "EXPERIMENT", Experime
 
 @dataclass(frozen=True)
 class RunResult:
-    """What one run produced."""
+    """What one run produced.
+
+    ``trajectory`` is None for a run that was not applicable (``metrics["outcome"] == "not_applicable"``);
+    ``reference_kind`` is the problem's reference kind (``point``, ``sine``, …), for the report's task types.
+    """
 
     spec: RunSpec
     metrics: dict
-    trajectory: Trajectory
+    trajectory: Trajectory | None
+    reference_kind: str | None = None
+
+
+#: ``metrics["outcome"]`` of a run that was not run because its controller refuses the problem.
+NOT_APPLICABLE = Outcome.NOT_APPLICABLE.value
+
+
+def not_applicable_metrics(problem: Problem, controller: str, reason: str, seed: int) -> dict:
+    """The row of a refused (problem, controller) pair: who, where, ``outcome`` and the refusal reason."""
+    return {"problem": problem.name, "controller": controller, "plant": problem.plant.value, "dt": problem.dt,
+            "outcome": NOT_APPLICABLE, "reason": reason, "seed": seed}
+
+
+def is_not_applicable(result: RunResult) -> bool:
+    """True for a row that was not run (its controller refuses the problem)."""
+    return result.trajectory is None or result.metrics.get("outcome") == NOT_APPLICABLE
 
 
 def _ignore_interrupts() -> None:
@@ -181,15 +207,32 @@ class ProgressBar:
         self.stream.flush()
 
 
-def validate(experiment: Experiment, extra_dirs: Iterable[Path] = ()) -> None:
-    """Check every run's problem, overrides and controller before anything runs."""
+def validate(experiment: Experiment, extra_dirs: Iterable[Path] = ()) -> list[tuple[Problem, str | None]]:
+    """Check every run's problem, overrides and controller before anything runs.
+
+    Returns
+    -------
+    list of (Problem, str or None)
+        Per run, its problem as the controller runs it and, for a pair the
+        controller refuses (:class:`~nmpc_khepera.controllers.NotApplicableError`),
+        the reason; such a run is written as a ``not_applicable`` row, not run.
+        Any other error raises.
+    """
     if not experiment.runs:
         raise ProblemError(f"experiment {experiment.name}: has no runs")
     labels = [(spec.group, spec.label) for spec in experiment.runs]
     if len(set(labels)) != len(labels):
         raise ProblemError(f"experiment {experiment.name}: run labels must be unique within a group")
+    checked: list[tuple[Problem, str | None]] = []
     for spec in experiment.runs:
-        checked_controller(spec.build(extra_dirs), spec.controller)
+        problem = spec.build(extra_dirs)
+        try:
+            checked_controller(problem, spec.controller)
+        except NotApplicableError as refusal:
+            checked.append((problem, str(refusal)))
+        else:
+            checked.append((problem, None))
+    return checked
 
 
 #: The manifest's "store" field: this folder is a sweep's resume store, written by us.
@@ -312,15 +355,20 @@ def run_experiment(
     """
     if workers < 1:
         raise ProblemError(f"--workers: must be ≥ 1, got {workers}")
-    validate(experiment, extra_dirs)
+    checked = validate(experiment, extra_dirs)
     specs = experiment.runs
     bar = ProgressBar(len(specs), f"sweep {experiment.name}") if progress else None
     dirs = tuple(Path(d) for d in extra_dirs)
-    outcomes: list[tuple[dict, Trajectory] | None] = [None] * len(specs)
+    outcomes: list[tuple[dict, Trajectory | None] | None] = [None] * len(specs)
     if store is not None:
         for index, outcome in store.load().items():
             if index < len(specs):
                 outcomes[index] = outcome
+    # Refused pairs are rows, not runs: nothing to compute, so nothing to keep in the resume store.
+    for index, (problem, reason) in enumerate(checked):
+        if reason is not None:
+            outcomes[index] = (not_applicable_metrics(problem, specs[index].controller, reason, specs[index].seed),
+                               None)
     pending = [index for index, outcome in enumerate(outcomes) if outcome is None]
     finished = len(specs) - len(pending)
     if bar and finished:
@@ -340,7 +388,29 @@ def run_experiment(
             bar.update(finished)
     done = [outcome for outcome in outcomes if outcome is not None]
     assert len(done) == len(specs), "every run finished or the sweep raised"
-    return [RunResult(spec, *outcome) for spec, outcome in zip(specs, done)]
+    return [RunResult(spec, *outcome, problem.reference.kind) for spec, outcome, (problem, _) in
+            zip(specs, done, checked)]
+
+
+#: A label "NAME sSEED": one of several seeds of a controller.
+_SEEDED = re.compile(r"^(?P<name>.+) s\d+$")
+
+
+def first_seed_only(runs: Sequence[tuple[str, Trajectory]]) -> list[tuple[str, Trajectory]]:
+    """Of runs labelled "NAME sSEED", the first of each NAME (other labels all kept): one line per controller.
+
+    Ten seeds of nine controllers would be ninety lines in one figure; the tables show every seed.
+    """
+    seen: set[str] = set()
+    kept = []
+    for label, trajectory in runs:
+        match = _SEEDED.match(label)
+        if match is not None:
+            if match["name"] in seen:
+                continue
+            seen.add(match["name"])
+        kept.append((label, trajectory))
+    return kept
 
 
 def _slug(label: str) -> str:
@@ -351,27 +421,38 @@ def _slug(label: str) -> str:
 def write_results(experiment: Experiment, results: Sequence[RunResult], directory: Path) -> str:
     """Write ``results.csv``, the group figures and ``summary.md``; return the summary."""
     directory = Path(directory)
-    metric_keys = [key for key in results[0].metrics if key not in ("problem", "controller")]
+    # The columns of the runs that ran first, then any key only some rows have (a refusal's reason).
+    ordered = sorted(results, key=is_not_applicable)
+    metric_keys = [key for key in dict.fromkeys(k for r in ordered for k in r.metrics)
+                   if key not in ("problem", "controller", "seed")]
     with open(directory / "results.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
-        metric_keys = [key for key in metric_keys if key != "seed"]
         writer.writerow(["group", "label", "problem", "controller", "overrides", "seed", *metric_keys])
         for result in results:
             spec = result.spec
-            values = [json.dumps(v) if isinstance(v, dict) else v for v in (result.metrics[k] for k in metric_keys)]
+            values = [json.dumps(v) if isinstance(v, dict) else v
+                      for v in (result.metrics.get(k, "") for k in metric_keys)]
             writer.writerow([spec.group, spec.label, spec.problem, spec.controller, spec.overrides,
                              spec.seed, *values])
     sections = [f"# {experiment.name}: {experiment.description}\n", "Errors in mm, solve times in µs.\n"]
     for group in experiment.groups:
         members = [r for r in results if r.spec.group == group]
+        ran = [r for r in members if not is_not_applicable(r)]
         folder = directory / _slug(group)  # groups may read "scenario / plant"
         folder.mkdir()
-        for result in members:
+        for result in ran:
+            assert result.trajectory is not None
             result.trajectory.write_csv(folder / f"{_slug(result.spec.label)}.csv")
-        plot_all([(r.spec.label, r.trajectory) for r in members], folder, f"{experiment.name}: {group}",
-                 log_time=group in experiment.log_time_groups,
-                 wheel_limit=min(r.metrics["wheel_speed_limit_m_s"] for r in members))
-        sections.append(f"## {group}\n\n" + markdown_table([(r.spec.label, r.metrics) for r in members]))
+        if ran:
+            plot_all(first_seed_only([(r.spec.label, r.trajectory) for r in ran if r.trajectory is not None]),
+                     folder, f"{experiment.name}: {group}", log_time=group in experiment.log_time_groups,
+                     wheel_limit=min(r.metrics["wheel_speed_limit_m_s"] for r in ran))
+        section = f"## {group}\n\n" + markdown_table([(r.spec.label, r.metrics) for r in ran])
+        refused = [r for r in members if is_not_applicable(r)]
+        if refused:
+            section += "\nNot applicable, not run:\n\n" + "".join(
+                f"- {r.spec.label}: {r.metrics.get('reason', '')}\n" for r in refused)
+        sections.append(section)
     summary = "\n".join(sections)
     (directory / "summary.md").write_text(summary)
     return summary

@@ -61,7 +61,7 @@ def cli_metrics(capsys, tmp_path, controller: str, *options: str) -> dict:
 
 @pytest.mark.parametrize(("controller", "plant", "seed", "settings", "options"), [
     ("lmpc-thetameas", None, 0, {}, ()),
-    ("lmpc-thetaref", None, 0, {"horizon.Np": 4, "horizon.Nc": 3},
+    ("lmpc-thetameas", None, 0, {"horizon.Np": 4, "horizon.Nc": 3},
      ("--set", "horizon.Np=4", "--set", "horizon.Nc=3")),
     ("nmpc-rti", "khepera", 3, {}, ("--plant", "khepera", "--seed", "3")),
 ])  # fmt: skip
@@ -72,6 +72,18 @@ def test_api_metrics_equal_the_cli_json(capsys, tmp_path, controller, plant, see
     assert untimed(json.loads(jsonio.dumps(result.metrics))) == untimed(expected)
     assert result.metrics["seed"] == seed and result.controller == controller
     assert len(result.trajectory) == result.problem.steps + 1
+
+
+def test_a_point_target_refuses_the_theta_ref_mpc_naming_the_one_to_use():
+    from nmpc_khepera.controllers import NotApplicableError
+
+    with pytest.raises(NotApplicableError, match=r"^lmpc-thetaref: θ_ref is undefined at a point target .*"
+                                                 r"use lmpc-thetameas") as caught:
+        simulate(api_problem(), "lmpc-thetaref")
+    assert isinstance(caught.value, ProblemError) and "\n" not in str(caught.value)
+    with pytest.raises(ProblemError, match="kanayama: a trajectory tracker"):
+        simulate(api_problem(), "kanayama")
+    assert simulate(api_problem(), "lmpc-thetaref", settings={"controller.generator": True, "steps": 5}).metrics
 
 
 def test_the_result_holds_the_problem_as_the_controller_ran_it():

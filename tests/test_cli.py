@@ -244,3 +244,31 @@ def test_importing_the_cli_leaves_a_scripts_ctrl_c_alone():
               "import nmpc_khepera.cli\nassert signal.getsignal(signal.SIGINT) is mine\n")
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+@pytest.mark.parametrize(("controller", "advice"), [
+    ("lmpc-qp", "lmpc-qp: θ_ref is undefined at a point target (reference.kind=point); use lmpc-thetameas"),
+    ("lmpc-thetaref", "lmpc-thetaref: θ_ref is undefined at a point target"),
+    ("lmpc-du", "lmpc-du: θ_ref is undefined at a point target"),
+    ("lmpc-offset-free", "lmpc-offset-free: θ_ref is undefined at a point target"),
+    ("kanayama", "kanayama: a trajectory tracker does not stabilise a point target"),
+    ("dfl", "dfl: a trajectory tracker does not stabilise a point target"),
+])  # fmt: skip
+def test_point_targets_refuse_the_theta_ref_mpcs_and_the_trackers_in_one_line(capsys, in_tmp, controller, advice):
+    code, out, err = invoke(capsys, "simulate", "point_to_point", "--controller", controller)
+    assert code == 2 and out == ""
+    assert err.startswith(f"nmpc-khepera: error: {advice}") and err.count("\n") == 1
+    assert not (in_tmp / "out").exists()  # refused before anything is written
+    code, _, err = invoke(capsys, "run", "point_to_point", "--controller", controller, "--emulate")
+    assert code == 2 and advice in err and err.count("\n") == 1
+
+
+def test_the_measured_heading_mpc_runs_at_a_point_target(capsys, in_tmp):
+    code, out, err = invoke(capsys, "simulate", "point_to_point", "--controller", "lmpc-thetameas", "--json",
+                            "--set", "steps=20")
+    assert code == 0, err
+    assert json.loads(out)["controller"] == "lmpc-thetameas"
+    # The θ_ref variants apply once their heading is measured: the refusal is a capability, not a name.
+    code, _, err = invoke(capsys, "simulate", "point_to_point", "--controller", "lmpc-qp", "--set", "steps=5",
+                          "--set", "controller.heading=measured")
+    assert code == 0, err

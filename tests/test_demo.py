@@ -1,3 +1,5 @@
+import csv
+
 import pytest
 
 from nmpc_khepera.controllers import CONTROLLERS
@@ -9,17 +11,28 @@ from nmpc_khepera.problem import list_problems
 def test_demo_writes_every_run_and_the_summary(tmp_path, capsys):
     summary = run_demo(tmp_path / "out", steps=30, workers=1)
     out = tmp_path / "out"
+    rows = {(row["group"], row["controller"]): row for row in csv.DictReader(open(out / "all_controllers" /
+                                                                                   "results.csv"))}
     for problem in list_problems():
         folder = out / "all_controllers" / problem.name
         assert (folder / "path.png").is_file()
+        point = problem.reference.kind == "point"
         for controller in CONTROLLERS:
-            assert (folder / f"{controller}.csv").is_file()
+            # A θ_ref MPC or a trajectory tracker at a point target is a row, not a run.
+            refused = point and controller in ("lmpc-thetaref", "lmpc-du", "lmpc-offset-free", "lmpc-qp",
+                                               "kanayama", "dfl")
+            assert (rows[problem.name, controller]["outcome"] == "not_applicable") == refused, (problem, controller)
+            assert (folder / f"{controller}.csv").is_file() != refused
         assert f"## {problem.name}" in summary
     assert (out / "sweep-thesis_mpc" / "table5_x_axis" / "errors.png").is_file()
     assert (out / "sweep-mpc_mismatch" / "results.csv").is_file()
     assert (out / "sweep-wheel_pi_low_speed" / "results.csv").is_file()
     assert (out / "vision" / "thesis-0.png").is_file() and "| blobs |" in summary
     assert (out / "summary.md").read_text().startswith(summary)
+    # The headline compares each family as it is meant to be used: lmpc-thetameas at the point target.
+    report = (out / "report.md").read_text()
+    assert "## Point targets" in report and "## Trajectories" in report and "| lmpc-thetameas |" in report
+    assert "](report/point_summary.png)" in report and (out / "report" / "trajectory_summary.png").is_file()
     assert summary in capsys.readouterr().out
 
 

@@ -1,8 +1,11 @@
 import numpy as np
 import pytest
 
-from nmpc_khepera.metrics import TIMING_KEYS, compute_metrics, tracking_errors
+from nmpc_khepera import jsonio
+from nmpc_khepera.metrics import TIMING_KEYS, Outcome, compute_metrics, outcome, tracking_errors, wheel_sign_changes
+from nmpc_khepera.model import SPEED_UNIT_M_S
 from nmpc_khepera.trajectory import Trajectory
+from nmpc_khepera.world import BODY_RADIUS_M, Arena
 
 
 def make_trajectory(x, y, theta, theta_ref, solve=None):
@@ -81,4 +84,145 @@ def test_settling_time_effort_and_chatter():
     m = compute_metrics(tr, "p", "c", "ideal", 0.5)
     expected = 4 * 0.5 * (0.1**2 + (0.053 / 2) ** 2)
     assert m["control_effort"] == pytest.approx(expected)
-    assert m["omega_sign_changes_last_2s"] == 3
+    # ω flips sign every sample, but the applied wheels are zero: no wheel chatter
+    assert m["wheel_sign_changes_last_2s"] == 0 and "omega_sign_changes_last_2s" not in m
+
+
+def at_rest_trajectory(n, dt=0.01, omega=None, left=None, right=None):
+    """A robot standing at the target; commanded ω and applied wheel speeds as given (default zero)."""
+    tr = make_trajectory(x=np.zeros(n), y=np.zeros(n), theta=np.zeros(n), theta_ref=np.zeros(n))
+    tr.t = np.arange(n) * dt
+    if omega is not None:
+        tr.omega[:] = omega
+    if left is not None:
+        tr.v_left_applied[:] = left
+    if right is not None:
+        tr.v_right_applied[:] = right
+    return tr
+
+
+def test_wheel_sign_changes_ignore_flicker_below_one_quantum():
+    n = 301  # 3 s at 10 ms
+    flicker = np.where(np.arange(n) % 2, 1.0, -1.0) * 0.1  # ω = ±0.1 rad/s: wheels ±2.65 mm/s, under 8 mm/s / 2
+    wheels = flicker * 0.053 / 2
+    tr = at_rest_trajectory(n, omega=flicker, left=-wheels, right=wheels)
+    assert wheel_sign_changes(tr) == 0
+    assert compute_metrics(tr, "p", "c", "ideal", 0.01)["wheel_sign_changes_last_2s"] == 0
+
+
+def test_wheel_sign_changes_count_real_flips_skipping_zeros():
+    q = SPEED_UNIT_M_S
+    # t = 0 … 4 s, 1 s apart: the window t ≥ 2 s holds the last three rows.
+    left = [5 * q, -5 * q, 2 * q, 0.0, -1.2 * q]  # in the window: +2, 0, −1 → one flip (the zero skipped)
+    right = [-q, q, -3 * q, 2.6 * q, 0.4 * q]  # in the window: −3, +3, 0 → one flip (0.4 rounds to 0)
+    tr = at_rest_trajectory(5, dt=1.0, left=left, right=right)
+    assert wheel_sign_changes(tr) == 2
+    assert wheel_sign_changes(tr, window_s=4.0) == 6  # the whole run: left +5,−5,+2,−1 (3); right −1,+1,−3,+3 (3)
+    assert compute_metrics(tr, "p", "c", "ideal", 1.0)["wheel_sign_changes_last_2s"] == 2
+
+
+def test_wheel_sign_changes_of_a_twin_run_with_tiny_alternating_omega():
+    import dataclasses
+
+    from nmpc_khepera.command import Command, SolveInfo, Status
+    from nmpc_khepera.controllers.base import Controller
+    from nmpc_khepera.loop import closed_loop
+    from nmpc_khepera.plant import make_plant
+    from nmpc_khepera.problem import PlantKind, load_problem
+
+    class Flicker(Controller):
+        name = "flicker"
+
+        def __init__(self, omega):
+            super().__init__()
+            self.omega = omega
+
+        def reset(self, problem):
+            self.sign = 1.0
+
+        def feedback(self, t, x_hat, reference):
+            self.sign = -self.sign
+            return Command(0.0, self.sign * self.omega, SolveInfo(Status.OK, 1, 0.0))
+
+    problem = dataclasses.replace(load_problem("ebcuf_origin"), steps=300, plant=PlantKind.KHEPERA)
+    quiet = closed_loop(problem, Flicker(0.05), make_plant(problem, 0))  # wheels ±1.3 mm/s: rounds to 0
+    assert np.any(quiet.omega != 0) and wheel_sign_changes(quiet) == 0
+    loud = closed_loop(problem, Flicker(1.0), make_plant(problem, 0))  # wheels ±26.5 mm/s: ±3 units
+    units = np.rint(loud.v_left_applied[loud.t >= loud.t[-1] - 2.0] / SPEED_UNIT_M_S)
+    nonzero = np.sign(units[units != 0])
+    expected = 2 * int(np.sum(nonzero[1:] != nonzero[:-1]))  # the right wheel mirrors the left
+    assert expected > 50 and wheel_sign_changes(loud) == expected
+
+
+def point_run(position, left, dt=0.5):
+    """A point-target run along x towards the origin; the applied wheel speeds (both) as given."""
+    n = len(position)
+    tr = make_trajectory(x=position, y=np.zeros(n), theta=np.zeros(n), theta_ref=np.zeros(n))
+    tr.t = np.arange(n) * dt
+    tr.v_left_applied[:] = left
+    tr.v_right_applied[:] = left
+    return tr
+
+
+def test_point_target_metrics_by_hand():
+    # t = 0, 0.5, …, 3 s. Within 5 mm from row 2 (t = 1 s), within 1 mm from row 3 (t = 1.5 s);
+    # the wheels stop from row 3: at rest and within 5 mm from t = 1.5 s, 1.5 s ≥ 1 s before the end.
+    tr = point_run([0.02, 0.01, 0.004, 0.0008, 0.0005, 0.0, 0.0], [0.01, 0.01, 0.01, 0, 0, 0, 0])
+    tr.theta[-1], tr.theta_ref[:] = 0.5, 3.0
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="point")
+    assert m["outcome"] == "reached" and m["reached"] is True
+    assert m["time_to_5mm_s"] == 1.0 and m["time_to_1mm_s"] == 1.5
+    assert m["final_position_error_m"] == 0.0
+    assert m["final_heading_error_rad"] == pytest.approx(0.5 - 3.0)
+    assert m["path_length_m"] == pytest.approx(0.02)
+    assert m["effort_m2_s"] == pytest.approx(3 * 0.5 * (0.01**2 + 0.01**2))
+    # Inferred without the kind: a fixed reference is a point.
+    assert compute_metrics(tr, "p", "c", "ideal", 0.5)["reached"] is True
+
+
+def test_reached_needs_one_second_at_rest_within_5mm():
+    position = [0.02, 0.004, 0.004, 0.004, 0.004, 0.004, 0.004]  # within 5 mm from t = 0.5 s
+    exactly = point_run(position, [0.01, 0.01, 0.01, 0.01, 0, 0, 0])  # at rest from t = 2 s: 1 s before t_N = 3 s
+    assert outcome(exactly, "point") is Outcome.REACHED
+    short = point_run(position, [0.01, 0.01, 0.01, 0.01, 0.01, 0, 0])  # at rest from t = 2.5 s: 0.5 s
+    m = compute_metrics(short, "p", "c", "ideal", 0.5, reference_kind="point")
+    assert m["outcome"] == "tracking" and m["reached"] is False and m["time_to_5mm_s"] == 0.5
+    creeping = point_run(position, [0.01, 0.01, 0.01, 0.007, 0.007, 0.007, 0])  # 7 mm/s: below one quantum
+    assert outcome(creeping, "point") is Outcome.REACHED
+    away = point_run([0.02, 0.004, 0.004, 0.004, 0.004, 0.006, 0.004], [0] * 7)  # out of the band at t = 2.5 s
+    m = compute_metrics(away, "p", "c", "ideal", 0.5, reference_kind="point")
+    assert m["reached"] is False and m["time_to_5mm_s"] == 3.0
+    never = point_run([0.02] * 7, [0] * 7)
+    m = compute_metrics(never, "p", "c", "ideal", 0.5, reference_kind="point")
+    assert m["time_to_5mm_s"] is None and m["time_to_1mm_s"] is None and m["outcome"] == "tracking"
+    text = jsonio.dumps(m)
+    assert '"time_to_1mm_s": null' in text and "NaN" not in text and "Infinity" not in text
+
+
+def test_trajectory_metrics_by_hand():
+    tr = make_trajectory(x=[0.03, 0.0, 0.01, 0.0], y=[0.04, 0.0, 0.0, 0.0], theta=[0] * 4, theta_ref=[0] * 4)
+    tr.x_ref[:] = tr.x_ref + np.array([0.0, 0.1, 0.2, 0.3])  # a moving reference along x
+    tr.x[:] = tr.x + tr.x_ref
+    tr.v_ref[:] = 0.2
+    tr.v_left_applied[:] = [0.1, 0.2, 0.3, 0.0]
+    tr.v_right_applied[:] = [0.1, 0.0, -0.1, 0.0]
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="sine")
+    assert m["outcome"] == "tracking"
+    assert m["max_position_error_m"] == pytest.approx(0.05)
+    assert m["rms_position_error_tail_m"] == pytest.approx(np.sqrt((0.01**2 + 0) / 2))  # t ≥ 0.75 s: rows 2, 3
+    assert m["effort_m2_s"] == pytest.approx(0.5 * (0.02 + 0.04 + 0.1))
+    assert m["path_length_m"] == pytest.approx(np.hypot(0.07, 0.04) + 0.11 + 0.09)
+    assert m["reached"] is None and m["time_to_5mm_s"] is None and m["time_to_1mm_s"] is None
+
+
+def test_outcome_collision_and_diverged_from_the_record():
+    arena = Arena(-0.1, 0.1, -0.1, 0.1)
+    edge = 0.1 - BODY_RADIUS_M
+    held = point_run([0.0, 0.05, edge, edge, 0.0, 0.0, 0.0], [0] * 7)
+    assert outcome(held, "point", arena) is Outcome.COLLISION
+    assert outcome(held, "point") is Outcome.REACHED  # no arena: nothing to touch
+    clear = point_run([0.0, 0.05, edge - 1e-6, 0.0, 0.0, 0.0, 0.0], [0] * 7)
+    assert outcome(clear, "point", arena) is Outcome.REACHED
+    held.status[3:] = "diverged"
+    assert compute_metrics(held, "p", "c", "ideal", 0.5, reference_kind="point", arena=arena)["outcome"] == "diverged"
+    assert {o.value for o in Outcome} == {"reached", "tracking", "diverged", "collision", "not_applicable"}

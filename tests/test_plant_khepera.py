@@ -149,7 +149,7 @@ def test_twin_experiment_reports_which_ebcuf_poles_settle():
                  and r.label.endswith(("-1", "-5")))
     results = run_experiment(type(experiment)(experiment.name, experiment.description, runs), progress=False)
     behaviour = {r.spec.label: r.metrics["behaviour"] for r in results}
-    flips = {r.spec.label: r.metrics["omega_sign_changes_last_2s"] for r in results}
+    flips = {r.spec.label: r.metrics["wheel_sign_changes_last_2s"] for r in results}
     assert behaviour["Kp 5, poles -1"] in ("settles", "chatters")  # Kp·Ts = 0.8
     # Kp·Ts ≥ 2: the sampled heading loop is unstable, the robot never comes to rest near the goal.
     for label in ("Kp 15, poles -1", "Kp 20, poles -1"):

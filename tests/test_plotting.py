@@ -35,3 +35,59 @@ def test_plot_all_writes_pngs(tmp_path):
     assert [p.name for p in paths] == list(FIGURES)
     for path in paths:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def drawn_lines(ax):
+    """The lines of an axes drawn as lines (markers only, e.g. start and end, are not lines)."""
+    return [line for line in ax.get_lines() if line.get_linestyle() not in ("None", "", " ")]
+
+
+def look(line):
+    """Colour and full dash pattern: ``get_linestyle`` says "--" for every custom dash."""
+    from matplotlib.colors import to_hex
+
+    return to_hex(line.get_color()), line.get_linestyle(), repr(getattr(line, "_unscaled_dash_pattern", None))
+
+
+def assert_readable(fig):
+    for ax in fig.axes:
+        lines = drawn_lines(ax)
+        assert len(lines) <= 8, (ax.get_title(), len(lines))
+        looks = [look(line) for line in lines]
+        assert len(set(looks)) == len(looks), (ax.get_title(), looks)
+
+
+def test_many_runs_become_small_multiples_by_family_with_distinct_looks():
+    from nmpc_khepera.controllers import CONTROLLERS
+    from nmpc_khepera.plotting import RUNS_PER_PANEL, panels
+
+    trajectory, _ = run(apply_overrides(load_problem("sine"), ["steps=20"]), "lmpc-thetaref")
+    data = [(name, trajectory) for name in CONTROLLERS] + [(f"lmpc-du s{seed}", trajectory) for seed in range(6)]
+    split = panels(data)
+    assert [title for title, _ in split][:2] == ["linear MPC (1/2)", "linear MPC (2/2)"]
+    assert {"nonlinear MPC", "flatness / EBCUF", "baselines"} <= {title for title, _ in split}
+    assert all(len(members) <= RUNS_PER_PANEL for _, members in split)
+    assert sorted(label for _, members in split for label, _ in members) == sorted(label for label, _ in data)
+    fig = path_figure(data, "many")
+    assert len(fig.axes) == len(split)
+    for ax in fig.axes:
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert labels[:2] == ["reference", "reference end"]  # the reference and the target in every panel
+        assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [m]", "y [m]")
+    assert_readable(fig)
+    for figure in (errors_figure(data), inputs_figure(data, wheel_limit=0.5)):
+        assert len(figure.axes) == 3 * len(split)
+        assert all(ax.get_ylabel().endswith("]") for ax in figure.axes)
+        assert_readable(figure)
+    plt.close("all")
+
+
+def test_a_few_runs_share_one_panel_each_in_its_own_colour_and_style():
+    trajectory, _ = run(apply_overrides(load_problem("sine"), ["steps=20"]), "lmpc-thetaref")
+    data = [(f"run {i}", trajectory) for i in range(7)]  # labels of no controller: one panel while they fit
+    for figure in (path_figure(data), errors_figure(data), inputs_figure(data, wheel_limit=0.5)):
+        assert_readable(figure)
+    (ax,) = path_figure(data).axes
+    assert len(drawn_lines(ax)) == 8  # seven runs and the reference
+    assert len(path_figure(data * 2).axes) == 2  # fourteen: two panels of the other runs
+    plt.close("all")

@@ -12,7 +12,8 @@ SMALL = Experiment(
     runs=(
         RunSpec("a", "sine", "lmpc-thetaref", ("steps=30",), "g1"),
         RunSpec("b", "x_axis", "lmpc-du", ("steps=30", "x0=-0.04,0.06,3.93"), "g1"),
-        RunSpec("c", "point_to_point", "lmpc-qp", ("steps=20",), "g2"),
+        # With the §8 generator lmpc-qp has a heading at the point target (θ_ref alone would be refused).
+        RunSpec("c", "point_to_point", "lmpc-qp", ("steps=20", "controller.generator=true"), "g2"),
     ),
 )
 
@@ -34,6 +35,7 @@ def test_sweep_writes_csv_figures_and_summary(tmp_path, capsys):
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert [r["label"] for r in rows] == ["a", "b", "c"]
     assert rows[1]["overrides"] == "steps=30;x0=-0.04,0.06,3.93" and rows[2]["controller"] == "lmpc-qp"
+    assert {row["outcome"] for row in rows} == {"tracking"}
     assert float(rows[0]["rms_position_error_m"]) > 0
     assert {p.name for p in (out / "g1").iterdir()} == {"path.png", "errors.png", "inputs.png", "a.csv", "b.csv"}
     assert {p.name for p in (out / "g2").iterdir()} == {"path.png", "errors.png", "inputs.png", "c.csv"}
@@ -51,6 +53,43 @@ def test_bad_runs_fail_before_anything_runs(tmp_path):
     with pytest.raises(ProblemError, match="--workers"):
         run_experiment(SMALL, workers=0)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_refused_pair_is_a_not_applicable_row_and_is_not_run(tmp_path, capsys):
+    experiment = Experiment("refusals", "θ_ref and a tracker at a point target, beside runs that apply", (
+        RunSpec("qp", "point_to_point", "lmpc-qp", ("steps=20",), "point"),
+        RunSpec("meas", "point_to_point", "lmpc-thetameas", ("steps=20",), "point"),
+        RunSpec("kanayama s1", "point_to_point", "kanayama", ("steps=20",), "point", seed=1),
+        RunSpec("kanayama", "sine", "kanayama", ("steps=20",), "sine"),
+    ))
+    results = sweep(experiment, tmp_path / "out", workers=2, progress=False)
+    refused = [r for r in results if r.trajectory is None]
+    assert [r.spec.label for r in refused] == ["qp", "kanayama s1"]
+    assert all(r.metrics["outcome"] == "not_applicable" for r in refused)
+    assert refused[0].metrics["reason"].startswith("lmpc-qp: θ_ref is undefined at a point target")
+    assert "use lmpc-thetameas" in refused[0].metrics["reason"]
+    assert "trajectory tracker" in refused[1].metrics["reason"] and refused[1].metrics["seed"] == 1
+    assert [r.reference_kind for r in results] == ["point", "point", "point", "sine"]
+    out = tmp_path / "out"
+    rows = {row["label"]: row for row in csv.DictReader(open(out / "results.csv"))}
+    assert list(rows) == ["qp", "meas", "kanayama s1", "kanayama"]
+    assert rows["qp"]["outcome"] == "not_applicable" and rows["qp"]["rms_position_error_m"] == ""
+    assert rows["qp"]["reason"] == refused[0].metrics["reason"] and rows["meas"]["reason"] == ""
+    assert rows["meas"]["outcome"] in ("reached", "tracking") and float(rows["meas"]["rms_position_error_m"]) > 0
+    assert {p.name for p in (out / "point").iterdir()} == {"path.png", "errors.png", "inputs.png", "meas.csv"}
+    summary = (out / "summary.md").read_text()
+    assert "Not applicable, not run:" in summary and "- qp: lmpc-qp: θ_ref is undefined" in summary
+    # Only refusals are rows: any other invalid setting still stops the sweep before it runs.
+    bad = Experiment("bad", "", (*experiment.runs, RunSpec("x", "point_to_point", "lmpc-qp", ("horizon.Nc=99",))))
+    with pytest.raises(ProblemError, match="horizon.Nc"):
+        sweep(bad, tmp_path / "bad", progress=False)
+
+
+def test_first_seed_only_keeps_one_line_per_controller():
+    from nmpc_khepera.sweep import first_seed_only
+
+    runs = [("a s0", 0), ("a s1", 1), ("b s3", 2), ("Q case A", 3), ("b s4", 4), ("Q case B", 5)]
+    assert first_seed_only(runs) == [("a s0", 0), ("b s3", 2), ("Q case A", 3), ("Q case B", 5)]
 
 
 def test_thesis_experiment_has_the_structure_of_tables_2_to_6():
@@ -161,7 +200,7 @@ def test_sweep_with_report_writes_report_md(tmp_path):
     report = (tmp_path / "out" / "report.md").read_text()
     assert "## g3 / twin" in report and "| d | 1 |" in report  # labels "NAME sSEED" group by NAME
     assert (tmp_path / "out" / "g3___twin" / "d_s3.csv").is_file()  # a group's folder name is file-safe
-    assert (tmp_path / "out" / "report" / "rms_boxplot.png").is_file() and "](report/rms_boxplot.png)" in report
+    assert (tmp_path / "out" / "report" / "error_boxplot.png").is_file() and "](report/error_boxplot.png)" in report
 
 
 def test_dask_local_cluster_listens_on_loopback_only():

@@ -84,4 +84,9 @@ def test_thesis_sweeps_are_bit_identical_to_the_goldens(name, every_group_once):
         assert {key for key in result.metrics if "_time_" in key} <= set(TIMING_KEYS)
         metrics = {k: v for k, v in result.metrics.items() if k not in TIMING_KEYS}
         assert metrics.pop("pose_source") == "truth"  # added after the goldens: what the errors are measured from
-        assert metrics == golden[result.spec.group, result.spec.label], result.spec.label
+        for key in ("outcome", "reached", "time_to_5mm_s", "time_to_1mm_s", "path_length_m", "effort_m2_s",
+                    "wheel_sign_changes_last_2s"):  # added after the goldens (issue 17)
+            metrics.pop(key)
+        expected = dict(golden[result.spec.group, result.spec.label])
+        expected.pop("omega_sign_changes_last_2s")  # replaced by wheel_sign_changes_last_2s (issue 17)
+        assert metrics == expected, result.spec.label

@@ -5,6 +5,12 @@ A registry entry is a controller class with a typed preset of its
 controller (its own horizon and weights); user settings are applied over the
 preset, so the family of linear MPCs is one parametrised class, not copies.
 Names are resolved here, at the edge; inside, settings are typed.
+
+An entry also declares the problems it refuses (``refuses``): the θ_ref
+variants of the linear MPC and the trajectory trackers refuse a point
+target. :func:`checked_controller`, the one check before a run, raises
+:class:`NotApplicableError` for them; a sweep writes such a pair as a
+``not_applicable`` row instead of running it.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from ..settings_text import format_value, parse_assignments
 from .base import Controller
 from .baselines import DynamicFeedbackLinearisation, Kanayama
 from .ebcuf import Ebcuf, EbcufCase
-from .linear_mpc import Correction, HeadingSource, InputForm, LinearMpc
+from .linear_mpc import Correction, HeadingSource, InputForm, LinearMpc, LinearPredictive
 from .linear_mpc_qp import QpLinearMpc
 from .nmpc import Nmpc
 from .ocp import ModelKind
@@ -27,6 +33,47 @@ from .rti import RealTimeIteration
 
 #: Typed changes by dotted path, as :func:`nmpc_khepera.problem.with_settings` takes them.
 Changes = Mapping[str, Any]
+#: ``(problem, controller) -> reason | None``: why the built controller does not apply to the problem.
+Refusal = Callable[[Problem, Controller], "str | None"]
+
+
+class NotApplicableError(ProblemError):
+    """The controller does not apply to the problem (a θ_ref MPC or a tracker at a point target).
+
+    A :class:`~nmpc_khepera.errors.ProblemError` (exit 2 on the command
+    line); sweeps catch it and write the pair as a ``not_applicable`` row.
+    """
+
+
+def applies_everywhere(problem: Problem, controller: Controller) -> str | None:
+    """The default capability: the controller refuses no problem."""
+    return None
+
+
+#: The reference kind of a fixed target (:class:`nmpc_khepera.references.Point`).
+POINT = "point"
+
+
+def needs_theta_ref(problem: Problem, controller: Controller) -> str | None:
+    """A linear MPC evaluating B(θ) at θ_ref refuses a point target, where θ_ref is undefined.
+
+    Its heading comes from the reference unless ``heading=measured`` or the
+    §8 generator (whose straight line has a heading) replaces the reference.
+    """
+    params = controller.params
+    if problem.reference.kind != POINT or params.heading is not HeadingSource.REFERENCE or params.generator:
+        return None
+    return (f"{controller.name}: θ_ref is undefined at a point target (reference.kind=point); use lmpc-thetameas "
+            "(measured θ with the on-line trajectory generator, thesis §8), or set controller.heading=measured "
+            "and controller.generator=true")
+
+
+def tracks_trajectories(problem: Problem, controller: Controller) -> str | None:
+    """A trajectory tracker (its law needs the reference's v_ref, ω_ref ≠ 0) refuses a point target."""
+    if problem.reference.kind != POINT:
+        return None
+    return (f"{controller.name}: a trajectory tracker does not stabilise a point target (reference.kind=point); "
+            "use lmpc-thetameas, nmpc-rti or ebcuf-c")
 
 
 @dataclass(frozen=True)
@@ -50,6 +97,10 @@ class ControllerSpec:
     fixed : tuple of str
         Preset parameters that define the name: setting them otherwise is an
         error (``nmpc-dyn`` with ``controller.model=kinematic`` would be ``nmpc-rti``).
+    refuses : callable
+        ``(problem, controller) -> str | None``: the one-line reason the built
+        controller does not apply to ``problem`` (None: it applies). Checked
+        by :func:`checked_controller`.
     """
 
     cls: type[Controller]
@@ -57,6 +108,22 @@ class ControllerSpec:
     preset: Mapping[str, Any] = field(default_factory=dict)
     adapt: Callable[[Problem, Changes], Problem] = with_settings
     fixed: tuple[str, ...] = ()
+    refuses: Refusal = applies_everywhere
+
+    @property
+    def family(self) -> str:
+        """The family the figures group the controller in: one of :data:`FAMILIES`."""
+        if issubclass(self.cls, LinearPredictive):
+            return FAMILIES[0]
+        if issubclass(self.cls, (Nmpc, RealTimeIteration)):
+            return FAMILIES[1]
+        if issubclass(self.cls, Ebcuf):
+            return FAMILIES[2]
+        return FAMILIES[3]
+
+
+#: Controller families, in the order the figures' panels show them.
+FAMILIES = ("linear MPC", "nonlinear MPC", "flatness / EBCUF", "baselines")
 
 
 #: The nonlinear MPCs' look-ahead, s, and their finest prediction step, s.
@@ -84,18 +151,20 @@ def nmpc_adapt(problem: Problem, changes: Changes) -> Problem:
 
 #: Registry of controllers by CLI name.
 CONTROLLERS: dict[str, ControllerSpec] = {
-    "lmpc-thetaref": ControllerSpec(LinearMpc, "thesis linear MPC, closed form, F from θ_ref (§3.5)"),
+    "lmpc-thetaref": ControllerSpec(LinearMpc, "thesis linear MPC, closed form, F from θ_ref (§3.5)",
+                                    refuses=needs_theta_ref),
     "lmpc-thetameas": ControllerSpec(
         LinearMpc, "thesis §8: F from the measured θ, on-line linear trajectory to the target",
         {"heading": HeadingSource.MEASURED, "generator": True},
     ),
     "lmpc-du": ControllerSpec(LinearMpc, "Δu form (App. B.2/B.5/C.2); correction=model_error gives B.3",
-                              {"form": InputForm.INCREMENT}),
+                              {"form": InputForm.INCREMENT}, refuses=needs_theta_ref),
     "lmpc-offset-free": ControllerSpec(
         LinearMpc, "Δu form with an input-disturbance estimate: offset-free under model mismatch",
-        {"form": InputForm.INCREMENT, "correction": Correction.DISTURBANCE},
+        {"form": InputForm.INCREMENT, "correction": Correction.DISTURBANCE}, refuses=needs_theta_ref,
     ),
-    "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as an OSQP QP over the inputs with wheel-speed (and Δu) bounds"),
+    "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as an OSQP QP over the inputs with wheel-speed (and Δu) bounds",
+                              refuses=needs_theta_ref),
     "nmpc": ControllerSpec(Nmpc, "nonlinear MPC, multiple shooting (IPOPT or sqpmethod with qrqp / OSQP)",
                            adapt=nmpc_adapt),
     "nmpc-rti": ControllerSpec(RealTimeIteration,
@@ -110,8 +179,9 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "ebcuf-d": ControllerSpec(Ebcuf, "EBCUF case D: reduced-order observer of ẋ, ẏ (§4.4.4)", {"case": EbcufCase.D}),
     "ebcuf-track": ControllerSpec(Ebcuf, "flatness-based tracking: reference feedforward plus EBCUF feedback",
                                   {"case": EbcufCase.TRACK}),
-    "kanayama": ControllerSpec(Kanayama, "Kanayama's tracking law (baseline)"),
-    "dfl": ControllerSpec(DynamicFeedbackLinearisation, "dynamic feedback linearisation (baseline)"),
+    "kanayama": ControllerSpec(Kanayama, "Kanayama's tracking law (baseline)", refuses=tracks_trajectories),
+    "dfl": ControllerSpec(DynamicFeedbackLinearisation, "dynamic feedback linearisation (baseline)",
+                          refuses=tracks_trajectories),
 }  # fmt: skip
 
 
@@ -140,13 +210,26 @@ def configure(problem: Problem, name: str, changes: Changes | Sequence[str] = ()
 
 
 def checked_controller(problem: Problem, name: str) -> Controller:
-    """Build ``name`` for ``problem`` and reject settings it would ignore (``solver.*`` without a solver)."""
+    """Build ``name`` for ``problem``; reject settings it would ignore and problems it does not apply to.
+
+    The one check before a run (``simulate``, ``compare``, ``run``, the API, a sweep's validation).
+
+    Raises
+    ------
+    UnknownNameError
+        ``solver.*`` settings for a controller without a solver.
+    NotApplicableError
+        The registry entry refuses the problem (``refuses``): e.g. ``lmpc-qp`` at a point target.
+    """
     controller = make_controller(name, problem.controller)
     if problem.solver and not controller.takes_solver_options:
         key = next(iter(problem.solver))
         solvers = ", ".join(n for n, s in CONTROLLERS.items() if s.cls.takes_solver_options)
         raise UnknownNameError(f"--set: {name} has no solver options, got 'solver.{key}'; "
                                f"controllers with a solver: {solvers}")
+    reason = lookup(name).refuses(problem, controller)
+    if reason is not None:
+        raise NotApplicableError(reason)
     return controller
 
 
@@ -162,5 +245,5 @@ def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Contr
     return spec.cls({**spec.preset, **params}, name=name)
 
 
-__all__ = ["CONTROLLERS", "Controller", "ControllerSpec", "checked_controller", "configure", "lookup",
-           "make_controller"]
+__all__ = ["CONTROLLERS", "FAMILIES", "Controller", "ControllerSpec", "NotApplicableError", "checked_controller",
+           "configure", "lookup", "make_controller"]

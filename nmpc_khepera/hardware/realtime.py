@@ -378,6 +378,7 @@ def run_summary(record: RunRecord, sensing: Sensing) -> dict:
         "samples_out_of_view": sensing.out_of_view,
         "samples_without_estimate": record.counts.samples_without_estimate,
         "fallbacks": record.counts.fallbacks,
+        "diverged_at_s": record.counts.diverged_at_s,
         "link_error": record.link_error,
         "robot_stopped": record.robot_stopped,
         "interrupted": record.interrupted,

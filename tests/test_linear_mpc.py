@@ -145,14 +145,14 @@ def test_thesis_6_2_longer_horizons_track_the_sine_better():
 
 
 def test_unconverted_weights_fail_as_design_says():
-    # docs/design.md §10.3: unconverted, Q = I barely moves the robot and case E diverges.
+    # docs/design.md §10.3: unconverted, Q = I barely moves the robot and case E diverges (the loop stops it).
     converted, _ = run(load_problem("x_axis"), "lmpc-thetaref")
     slack, _ = run(apply_overrides(load_problem("x_axis"), ["weights.Q=1,1,1", "weights.Lambda=1,1"]), "lmpc-thetaref")
     final = [tracking_errors(t)["position"][-1] for t in (converted, slack)]
     assert final[1] > 10 * final[0]
     case_e, _ = run(apply_overrides(load_problem("sine"), ["weights.Q=50,1000,10", "weights.Lambda=1,1"]),
                     "lmpc-thetaref")
-    assert np.max(tracking_errors(case_e)["position"]) > 1.0
+    assert np.any(case_e.status == "diverged") and np.max(tracking_errors(case_e)["position"]) > 0.2
     case_e_si, _ = run(apply_overrides(load_problem("sine"), ["weights.Q=" + ",".join(
         f"{q:g}" for q in thesis.q_case("E", 6))]), "lmpc-thetaref")
     assert np.max(tracking_errors(case_e_si)["position"]) < 0.1

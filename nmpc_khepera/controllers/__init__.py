@@ -21,6 +21,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from ..errors import ProblemError, UnknownNameError
 from ..problem import Problem, with_settings
+from ..references import Point
 from ..settings_text import format_value, parse_assignments
 from .base import Controller
 from .baselines import DynamicFeedbackLinearisation, Kanayama
@@ -131,6 +132,10 @@ NMPC_LOOKAHEAD_S = 2.0
 NMPC_STEP_S = 0.1
 
 
+#: The nonlinear MPCs' input-rate weights (Rv, Rω) at a point target.
+POINT_INPUT_RATE_WEIGHT = (1.0, 0.1)
+
+
 def nmpc_adapt(problem: Problem, changes: Changes) -> Problem:
     """The nonlinear MPCs' own grid and weights: a 2 s look-ahead, 20 × 0.1 s at a 10 ms loop; then ``changes``.
 
@@ -144,8 +149,11 @@ def nmpc_adapt(problem: Problem, changes: Changes) -> Problem:
     step = max(NMPC_STEP_S, dt)
     if Np is None:
         Np = max(int(math.ceil(NMPC_LOOKAHEAD_S / step - 1e-9)), 1)
+    # At a point target an input-rate weight keeps a resumed approach (after the terminal hold,
+    # controllers/terminal.py) from turning hard to correct a millimetre (benchmarks/RESULTS.md, issue 17).
+    rate = POINT_INPUT_RATE_WEIGHT if isinstance(problem.reference, Point) else (0.0, 0.0)
     own = {"horizon.Np": Np, "horizon.Nc": max(Np - 1, 0), "horizon.dt": float(step),
-           "weights.Q": (1000.0, 1000.0, 1.0), "weights.Lambda": (0.1, 0.01), "weights.R": (0.0, 0.0)}
+           "weights.Q": (1000.0, 1000.0, 1.0), "weights.Lambda": (0.1, 0.01), "weights.R": rate}
     return with_settings(problem, {**own, **changes})
 
 

@@ -52,11 +52,19 @@ from ..interrupts import CASADI_OSQP_LIBRARY, osqp_interrupt_flag, raise_if_inte
 from ..model import NU, NX, SPEED_UNIT_M_S, DynamicModel, UnicycleModel
 from ..problem import Problem
 from ..references import Reference
+from . import terminal
 from .base import Controller
 from .ocp import Integrator, ModelKind, TrackingOcp
 
 log = logging.getLogger(__name__)
 
+
+
+class PointHeading(enum.Enum):
+    """The heading at a point target (``controller.point_heading``)."""
+
+    AIM = "aim"  # free arrival heading: Qθ weighs the aim at the target (facing it, or facing away)
+    TARGET = "target"  # ``Point.heading`` weighted by Qθ as on a trajectory
 
 
 class NlpSolver(enum.Enum):
@@ -90,6 +98,19 @@ class NmpcParams:
     model : ModelKind
         ``kinematic`` (the unicycle) or ``dynamic`` (wheel speeds as states,
         motor commands as inputs, ``model.motors``; ``nmpc-dyn``).
+    point_heading : PointHeading
+        At a point target: ``aim`` (default; the arrival heading is free, and
+        Qθ weighs the robot's aim at the target, forward or backward, so that
+        a lateral error is one it can drive off, :func:`.ocp.state_residual`)
+        or ``target`` (``Point.heading`` weighted by Qθ). Trajectories always
+        weigh the reference heading.
+    hold_enter, hold_resume : float
+        The terminal mode at a point target (:mod:`.terminal`), in units of
+        the estimate's position noise σ (the twin camera's
+        ``twin.camera_sigma_m``): hold still once the estimate is within
+        ``hold_enter`` σ of the target, resume when the mean of the estimates
+        while holding leaves ``hold_resume`` σ (≥ ``hold_enter``). 0 switches
+        the mode off; without noise (the ideal plant) it never engages.
     """
 
     integrator: Integrator = Integrator.RK4
@@ -98,9 +119,15 @@ class NmpcParams:
     solver: NlpSolver = NlpSolver.IPOPT
     compiled: bool = False
     model: ModelKind = ModelKind.KINEMATIC
+    point_heading: PointHeading = PointHeading.AIM
+    hold_enter: float = bounded(1.0, 0.0, 3.0, "σ")
+    hold_resume: float = bounded(1.0, 0.0, 3.0, "σ")
 
     def __post_init__(self) -> None:
         check_ranges(self, "controller.")
+        if self.hold_enter > 0 and self.hold_resume < self.hold_enter:
+            raise ValueError(f"controller.hold_resume: must be ≥ controller.hold_enter = {self.hold_enter:g}, "
+                             f"got {self.hold_resume:g}")
 
 
 def _solver_options(kind: NlpSolver, user: dict) -> tuple[str, dict]:
@@ -160,8 +187,7 @@ class PredictiveBase(Controller):
         self.problem = problem
         self._h = problem.prediction_dt
         self._Np, self._Nc = problem.horizon.Np, problem.horizon.Nc
-        self.ocp = TrackingOcp.build(problem, self.params.integrator, self.params.substeps,
-                                     self.params.terminal_weight, self.params.model)
+        self.ocp = build_ocp(problem, self.params)
         self._model = UnicycleModel(problem.model.axle_length)
         self._to_unicycle = self.ocp.model.to_unicycle
         # u0 is a (v, ω); the model's input holding it is the same for the kinematic model.
@@ -173,6 +199,28 @@ class PredictiveBase(Controller):
         self._wheels = np.zeros(2)
         self._wheel_steps = FastFunction(DynamicModel(problem.model.motors, problem.model.axle_length).wheel_steps) \
             if self._dynamic else None
+        # The terminal mode at a point target (.terminal): its radii in m, and its state.
+        sigma = terminal.position_noise(problem)
+        self._hold_radii = (self.params.hold_enter * sigma, self.params.hold_resume * sigma)
+        self._hold = terminal.HoldState()
+
+    def hold_command(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command | None:
+        """The terminal mode's zero command while the robot holds at a point target; None when the MPC runs.
+
+        Holding forgets the plan: a resumed MPC starts from a fresh guess (and, for the RTI, a fresh
+        preparation), with u(k−1) = 0 as sent.
+        """
+        target = terminal.target_of(reference)
+        enter, resume = self._hold_radii
+        if target is None or enter <= 0:
+            if self._hold.holding:
+                self._hold = terminal.HoldState()
+            return None
+        self._hold = terminal.next_state(self._hold, x_hat, target, enter, resume)
+        if not self._hold.holding:
+            return None
+        self.plan = None
+        return self._send(np.zeros(self.ocp.nu), Status.OK, 0, 0.0)
 
     def full_state(self, pose: np.ndarray) -> np.ndarray:
         """The prediction model's state at the measured pose: the pose, and for the dynamic model the wheel speeds."""
@@ -241,6 +289,22 @@ class PredictiveBase(Controller):
             return Command.stop(Status.STOPPED if status is Status.STOPPED else Status.FALLBACK, elapsed)
         log.info("t=%.3f s: %s %s; applying the previous plan", t, self.name, status.value)
         return self._send(u, status, iterations, elapsed)
+
+
+def build_ocp(problem: Problem, params: NmpcParams) -> TrackingOcp:
+    """The OCP the nonlinear MPCs solve for ``problem``: at a point target it aims, unless the heading is given."""
+    at_point = terminal.target_of(problem.reference) is not None
+    return TrackingOcp.build(problem, params.integrator, params.substeps, params.terminal_weight, params.model,
+                             at_point and params.point_heading is PointHeading.AIM)
+
+
+def export_kind(kind: str, ocp: TrackingOcp) -> str:
+    """The generated code's cache kind: ``kind``, marked ``-aim`` when the OCP aims at a point target.
+
+    The cache key ignores the reference (the libraries take it as parameters), but the aim residual is
+    in the code itself.
+    """
+    return f"{kind}-aim" if ocp.weights.aim else kind
 
 
 class Nmpc(PredictiveBase):
@@ -342,7 +406,7 @@ class Nmpc(PredictiveBase):
     def export(self, problem: Problem) -> codegen.Export:
         """CasADi's ``sqpmethod`` with ``qrqp`` on this OCP, the solver that can be generated (IPOPT cannot)."""
         params = dataclasses.replace(self.params, compiled=False)
-        ocp = TrackingOcp.build(problem, params.integrator, params.substeps, params.terminal_weight, params.model)
+        ocp = build_ocp(problem, params)
 
         def solver() -> list[ca.Function]:
             nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ocp.constraints}
@@ -359,8 +423,9 @@ class Nmpc(PredictiveBase):
                     f"Rebuild: `cc -O2 -fPIC -shared {source.name} -o {library.name} -I{include} -lm`.\n"
                     f"In Python: `casadi.external('nmpc_sqp', '{library.name}')`.\n")
 
-        return codegen.Export(library="nmpc_sqp", kind="nmpc-sqp", problem=problem, params=params, readme=readme,
-                              functions=solver, loads=("nmpc_sqp",))
+        # The cache key leaves the reference out (the library is reference-free), but not whether the OCP aims.
+        return codegen.Export(library="nmpc_sqp", kind=export_kind("nmpc-sqp", ocp), problem=problem, params=params,
+                              readme=readme, functions=solver, loads=("nmpc_sqp",))
 
     def _solve(self, w0: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
         """One solve from ``w0``: (w, lam_g, stats); an interrupt during it raises KeyboardInterrupt.
@@ -393,6 +458,9 @@ class Nmpc(PredictiveBase):
 
     def _step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         started = time.perf_counter()
+        held = self.hold_command(t, x_hat, reference)
+        if held is not None:
+            return held
         x_hat = self.full_state(x_hat)
         poses, inputs = self.preview(t, reference)
         X0, U0 = self.initial_guess(t, x_hat, poses, inputs)

@@ -8,7 +8,9 @@ the full NLP and the Gauss–Newton real-time iteration:
 
 * position: √Qx (x − x_r), √Qy (y − y_r);
 * heading: √Qθ · 2 sin((θ − θ_r)/2), whose square 2 Qθ (1 − cos(θ − θ_r)) is
-  continuous across ±π and equals Qθ (θ − θ_r)² near zero;
+  continuous across ±π and equals Qθ (θ − θ_r)² near zero; at a point target
+  with a free arrival heading (``controller.point_heading=aim``) the same weight
+  acts on the aim at the target instead (:func:`state_residual`);
 * inputs: √Λ ⊙ (u − u_r) about the reference's own (v, ω), and √R ⊙ (u_j − u_{j−1})
   on the increments (u_{−1} = the last applied input);
 * terminal: the state residual at X_Np weighted by ``terminal_weight``.
@@ -102,22 +104,39 @@ class OcpWeights:
     increments: np.ndarray  # (2,) √Rv, √Rω
     terminal: float  # √ of the terminal factor
 
+    aim: bool = False  # heading residual: aim at the target (forward or backward), not a reference heading
+
     @classmethod
-    def from_problem(cls, problem: Problem, terminal_weight: float) -> "OcpWeights":
-        """The weights of ``problem`` (first step's Q and Λ), with the terminal factor."""
+    def from_problem(cls, problem: Problem, terminal_weight: float, aim: bool = False) -> "OcpWeights":
+        """The weights of ``problem`` (first step's Q and Λ), with the terminal factor.
+
+        ``aim``: the heading weight acts on the aim at the target (:func:`state_residual`), for a point
+        target whose arrival heading is free.
+        """
         Q = np.asarray(problem.weights.Q, dtype=float)[:NX]
         Lambda = np.asarray(problem.weights.Lambda, dtype=float)[:NU]
         R = np.asarray(problem.weights.R, dtype=float)[:NU]
-        return cls(np.sqrt(Q), np.sqrt(Lambda), np.sqrt(R), math.sqrt(terminal_weight))
+        return cls(np.sqrt(Q), np.sqrt(Lambda), np.sqrt(R), math.sqrt(terminal_weight), aim)
 
 
-def state_residual(x: ca.SX, reference: ca.SX, sqrt_q: np.ndarray) -> ca.SX:
-    """√Q-weighted pose error, heading as 2 sin(Δθ/2)."""
-    return ca.vertcat(
-        sqrt_q[0] * (x[0] - reference[0]),
-        sqrt_q[1] * (x[1] - reference[1]),
-        sqrt_q[2] * 2 * ca.sin((x[2] - reference[2]) / 2),
-    )
+#: The aim residual's smoothing distance, m: sin(bearing error) · d / √(d² + AIM_SMOOTHING_M²).
+AIM_SMOOTHING_M = 5e-3
+
+
+def state_residual(x: ca.SX, reference: ca.SX, sqrt_q: np.ndarray, aim: bool = False) -> ca.SX:
+    """√Q-weighted pose error, heading as 2 sin(Δθ/2); with ``aim``, as the aim at the reference position.
+
+    The aim residual is the sine of the angle between the robot's axis and the line to the target,
+    (−sin θ Δx + cos θ Δy)/√(Δx² + Δy² + ε²) (Δ: target − robot, ε = :data:`AIM_SMOOTHING_M`): zero
+    facing the target or facing away from it, so a lateral error becomes one the wheels can drive off,
+    and the robot parks with whatever heading its approach gave it.
+    """
+    dx, dy = reference[0] - x[0], reference[1] - x[1]
+    if aim:
+        heading = (-ca.sin(x[2]) * dx + ca.cos(x[2]) * dy) / ca.sqrt(dx**2 + dy**2 + AIM_SMOOTHING_M**2)
+    else:
+        heading = 2 * ca.sin((x[2] - reference[2]) / 2)
+    return ca.vertcat(sqrt_q[0] * (x[0] - reference[0]), sqrt_q[1] * (x[1] - reference[1]), sqrt_q[2] * heading)
 
 
 def discrete_dynamics(problem: Problem, integrator: Integrator, substeps: int) -> ca.Function:
@@ -211,6 +230,7 @@ class TrackingOcp:
     dynamics: ca.Function
     constraints: ca.SX  # all of g, stage by stage: X_0 − x̂, then (X_{j+1} − F(X_j, U_j), W U_j) for each stage
     is_equality: np.ndarray  # which rows of ``constraints`` are equalities
+    weights: OcpWeights  # the residuals' weights (the structured RTI builds its stages from them)
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -230,13 +250,16 @@ class TrackingOcp:
 
     @classmethod
     def build(cls, problem: Problem, integrator: Integrator, substeps: int, terminal_weight: float,
-              kind: ModelKind = ModelKind.KINEMATIC) -> "TrackingOcp":
-        """The multiple-shooting OCP of ``problem`` on the chosen model and integrator."""
+              kind: ModelKind = ModelKind.KINEMATIC, aim: bool = False) -> "TrackingOcp":
+        """The multiple-shooting OCP of ``problem`` on the chosen model and integrator.
+
+        ``aim``: the heading residual aims at the target (a point target with a free heading, :func:`state_residual`).
+        """
         Np, Nc = problem.horizon.Np, problem.horizon.Nc
         model = OcpModel.build(problem, kind, integrator, substeps)
         nx, nu = model.nx, model.nu
         layout = OcpLayout(Np, Nc, nx, nu)
-        weights = OcpWeights.from_problem(problem, terminal_weight)
+        weights = OcpWeights.from_problem(problem, terminal_weight, aim)
         F, B, T = model.dynamics, ca.DM(model.bound_matrix), ca.DM(model.to_unicycle)
         w = ca.SX.sym("w", layout.n_w)
         x_hat = ca.SX.sym("x_hat", nx)
@@ -250,7 +273,7 @@ class TrackingOcp:
         constraints, kinds = [X[0] - x_hat], [True] * nx
         previous = u_prev
         for j in range(Np):
-            residuals.append(state_residual(X[j], refs[:, j], weights.state))
+            residuals.append(state_residual(X[j], refs[:, j], weights.state, weights.aim))
             residuals.append(weights.inputs * ca.mtimes(T, U[j] - u_refs[:, j]))
             x_next = F(X[j], U[j])
             equalities.append(x_next - X[j + 1])
@@ -264,10 +287,11 @@ class TrackingOcp:
                 wheels.append(ca.mtimes(B, U[j]))
                 constraints.append(wheels[-1])
                 kinds += [False] * NU
-        residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state))
+        residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state, weights.aim))
         p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev)
         return cls(layout, model, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels),
-                   model.bound_matrix, problem.limits.wheel_speed, F, ca.vertcat(*constraints), np.array(kinds))
+                   model.bound_matrix, problem.limits.wheel_speed, F, ca.vertcat(*constraints), np.array(kinds),
+                   weights)
 
     @property
     def nx(self) -> int:

@@ -45,7 +45,7 @@ import casadi as ca
 import numpy as np
 
 from ..problem import Problem
-from .ocp import OcpWeights, TrackingOcp, state_residual
+from .ocp import TrackingOcp, state_residual
 
 
 @dataclass(frozen=True)
@@ -109,7 +109,8 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
                          qp_iterations: int) -> tuple[ca.Function, ca.Function, ca.Function, int]:
     """The structured RTI's functions, with the signatures of :func:`.rti.condensed_functions`.
 
-    ``qp_iterations`` caps the bounded QP's active-set iterations per decision variable.
+    ``qp_iterations`` caps the bounded QP's active-set iterations per decision variable. The residuals'
+    weights are the OCP's own (``ocp.weights``, built with ``terminal_weight``).
 
     Returns
     -------
@@ -125,7 +126,7 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     layout, model = ocp.layout, ocp.model
     Np, Nc, nx, nu = layout.Np, layout.Nc, ocp.nx, ocp.nu
     nz = nx + nu
-    weights = OcpWeights.from_problem(problem, terminal_weight)
+    weights = ocp.weights  # the OCP's own (a free heading at a point target included)
     T, W = ca.DM(model.to_unicycle), ca.DM(ocp.wheel_matrix)
     increments = bool(np.any(weights.increments))
 
@@ -136,7 +137,7 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     z = ca.vertcat(x, carried)
 
     def stage(applied, decision: bool):
-        rows = [state_residual(x, pose_ref, weights.state), weights.inputs * ca.mtimes(T, applied - u_ref)]
+        rows = [state_residual(x, pose_ref, weights.state, weights.aim), weights.inputs * ca.mtimes(T, applied - u_ref)]
         if decision and increments:
             rows.append(weights.increments * ca.mtimes(T, applied - carried))
         r = ca.vertcat(*rows)
@@ -159,7 +160,7 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     held_step = ca.Function("rti_stage_held", [x, carried, x_next, pose_ref, u_ref, P, p],
                             [ca.densify(P_held), ca.densify(p_held)]
                             + [ca.densify(ca.vec(v)) for v in held_outputs.values()])
-    r_N = weights.terminal * state_residual(x, pose_ref, weights.state)
+    r_N = weights.terminal * state_residual(x, pose_ref, weights.state, weights.aim)
     J_N = ca.jacobian(r_N, z)
     terminal = ca.Function("rti_terminal", [x, carried, pose_ref],
                            [ca.densify(ca.mtimes(J_N.T, J_N)), ca.densify(ca.mtimes(J_N.T, r_N))])

@@ -55,7 +55,7 @@ from ..fastcall import FastFunction
 from ..problem import Problem
 from ..references import Reference
 from . import rti_main
-from .nmpc import NmpcParams, Plan, PredictiveBase
+from .nmpc import NmpcParams, Plan, PredictiveBase, export_kind
 from .ocp import OcpLayout, TrackingOcp
 from .riccati import structured_functions
 
@@ -323,7 +323,7 @@ class RealTimeIteration(PredictiveBase):
             return rti_main.main_source(self.name, problem, ocp, functions()[1], x0, ocp.layout.join(X0, U0))
 
         return codegen.Export(
-            library="nmpc_rti", kind="nmpc-rti", problem=problem, params=plain,
+            library="nmpc_rti", kind=export_kind("nmpc-rti", ocp), problem=problem, params=plain,
             readme=lambda files: rti_main.readme(self.name, problem, files),
             functions=lambda: functions()[0], loads=("rti_linearise", "rti_prepare", "rti_feedback", "rti_feedback_qp"),
             package_functions=lambda: rti_main.support_functions(
@@ -368,6 +368,9 @@ class RealTimeIteration(PredictiveBase):
         self._prepare_for(t_next, x_guess, reference)
 
     def _step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
+        held = self.hold_command(t, x_hat, reference)
+        if held is not None:
+            return held  # nothing pending: the next feedback after a resume prepares around its x̂
         x_hat = self.full_state(x_hat)
         if self._t_prepared is None or abs(self._t_prepared - t) > 1e-12:
             # First sample (or a missed preparation): prepare around the measurement itself.

@@ -116,7 +116,7 @@ class SerialLink:
         """
         with self._lock:
             self.request(letter, *values)
-            fields = self.collect()
+            fields = self._collect(early_is_zero=False)
             assert fields is not None, "a request was outstanding"
             return fields
 
@@ -140,12 +140,16 @@ class SerialLink:
         already arrived before the host came to collect it, it is 0: the robot was on time, and how
         early is not known.
         """
+        return self._collect(early_is_zero=True)
+
+    def _collect(self, early_is_zero: bool) -> tuple[float, ...] | None:
+        """:meth:`collect`; ``early_is_zero=False`` (a synchronous exchange) times an early reply too."""
         with self._lock:
             if self._pending is None:
                 return None
             letter, command, started = self._pending
             try:
-                return self._await(letter, command, started)
+                return self._await(letter, command, started, early_is_zero)
             finally:
                 self._pending = None
 
@@ -162,13 +166,14 @@ class SerialLink:
         except _PORT_ERRORS as exc:
             raise LinkError(f"serial: {self.port}: {exc}") from None
 
-    def _await(self, letter: Letter, command: bytes, started: float) -> tuple[float, ...]:
+    def _await(self, letter: Letter, command: bytes, started: float, early_is_zero: bool) -> tuple[float, ...]:
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retried += 1
                 self._write(letter, command, attempt)
             try:
-                waiting = attempt == 0 and self._serial.in_waiting > 0  # it came while the host was busy
+                # A pipelined reply that came while the host was busy: how early is not known.
+                waiting = early_is_zero and attempt == 0 and self._serial.in_waiting > 0
                 line = self._serial.read_until(b"\n", MAX_LINE + 2)
             except _PORT_ERRORS as exc:
                 raise LinkError(f"serial: {self.port}: {exc}") from None

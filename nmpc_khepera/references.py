@@ -71,7 +71,7 @@ class Reference(abc.ABC):
     def __post_init__(self) -> None:
         for field in dataclasses.fields(self):  # type: ignore[arg-type]  # every subclass is a dataclass
             value = getattr(self, field.name)
-            if not math.isfinite(value):
+            if value is not None and not math.isfinite(value):  # None: an optional parameter left out
                 raise ProblemError(f"reference.{field.name}: must be a finite number, got {value}")
         check_ranges(self, "reference.")
         self.validate()
@@ -134,7 +134,7 @@ def _period(default: float):
     return bounded(default, 0.0, 1e4, "s", low_open=True)
 
 
-def _heading(default: float):
+def _heading(default: float | None):
     return bounded(default, -HEADING_RAD, HEADING_RAD, "rad")
 
 
@@ -211,20 +211,28 @@ class FigureEight(Reference):
 
 @dataclass(frozen=True)
 class Point(Reference):
-    """A fixed target pose; v = ω = 0 (the §8–9 experiments use (0.45, 0.45) m)."""
+    """A fixed target position, with an arrival heading only if one is given; v = ω = 0.
+
+    The §8–9 experiments use (0.45, 0.45) m. ``heading=None`` (the default)
+    leaves the arrival heading free: the reference's θ is then 0, as the flat
+    maps give it at rest, and the nonlinear MPCs aim at the target instead of
+    weighing θ (``controller.point_heading=auto``).
+    """
 
     kind: ClassVar[str] = "point"
     summary: ClassVar[str] = "fixed target point"
     x: float = _position(0.45)
     y: float = _position(0.45)
-    heading: float = _heading(0.0)
+    heading: float | None = _heading(None)
 
     def flat_output(self, t):
         """The fixed target point."""
         return self.x + 0 * t, self.y + 0 * t
 
-    def fixed_heading(self) -> float:
-        """The target's heading wrapped to (−π, π]."""
+    def fixed_heading(self) -> float | None:
+        """The target's heading wrapped to (−π, π], or None when the arrival heading is free."""
+        if self.heading is None:
+            return None
         return math.atan2(math.sin(self.heading), math.cos(self.heading))
 
 

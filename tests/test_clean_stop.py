@@ -90,3 +90,22 @@ def test_the_hold_radii_are_checked():
     with pytest.raises(ProblemError, match="controller.hold_enter"):
         make_controller("nmpc-rti", {"hold_enter": 5.0, "hold_resume": 5.0})
     assert make_controller("nmpc-rti", {"hold_enter": 0.0, "hold_resume": 0.0}).params.hold_enter == 0.0
+
+
+def test_the_arrival_heading_is_free_unless_the_problem_gives_one():
+    from nmpc_khepera.controllers.nmpc import build_ocp
+
+    free = configure(load_problem("point_to_point"), "nmpc-rti", {})
+    given = configure(load_problem("point_to_point"), "nmpc-rti", {"reference.heading": 1.0})
+    assert free.reference.heading is None and build_ocp(free, make_controller("nmpc-rti").params).weights.aim
+    assert not build_ocp(given, make_controller("nmpc-rti").params).weights.aim
+    assert build_ocp(given, make_controller("nmpc-rti", {"point_heading": "aim"}).params).weights.aim
+    # On the ideal plant the given heading is reached; the free one is reported either way.
+    ended = nmpc_khepera.simulate(load_problem("point_to_point"), "nmpc-rti", plant="ideal",
+                                  settings={"reference.heading": 1.0, "steps": 1500})
+    assert ended.metrics["final_position_error_m"] < 0.005
+    assert abs(ended.metrics["final_heading_error_rad"]) < 0.05
+    free_run = nmpc_khepera.simulate(load_problem("point_to_point"), "nmpc-rti", plant="ideal",
+                                     settings={"steps": 1500})
+    assert free_run.metrics["final_position_error_m"] < 0.005
+    assert free_run.metrics["final_heading_error_rad"] is not None

@@ -51,7 +51,7 @@ from ..fastcall import FastFunction
 from ..interrupts import CASADI_OSQP_LIBRARY, osqp_interrupt_flag, raise_if_interrupt, raise_if_interrupted
 from ..model import NU, NX, SPEED_UNIT_M_S, DynamicModel, UnicycleModel
 from ..problem import Problem
-from ..references import Reference
+from ..references import Point, Reference
 from . import terminal
 from .base import Controller
 from .ocp import Integrator, ModelKind, TrackingOcp
@@ -63,8 +63,9 @@ log = logging.getLogger(__name__)
 class PointHeading(enum.Enum):
     """The heading at a point target (``controller.point_heading``)."""
 
+    AUTO = "auto"  # ``target`` when the problem gives ``Point.heading``, else ``aim``
     AIM = "aim"  # free arrival heading: Qθ weighs the aim at the target (facing it, or facing away)
-    TARGET = "target"  # ``Point.heading`` weighted by Qθ as on a trajectory
+    TARGET = "target"  # ``Point.heading`` (0 when not given) weighted by Qθ as on a trajectory
 
 
 class NlpSolver(enum.Enum):
@@ -99,7 +100,8 @@ class NmpcParams:
         ``kinematic`` (the unicycle) or ``dynamic`` (wheel speeds as states,
         motor commands as inputs, ``model.motors``; ``nmpc-dyn``).
     point_heading : PointHeading
-        At a point target: ``aim`` (default; the arrival heading is free, and
+        At a point target: ``auto`` (default: ``target`` when the problem gives
+        ``Point(heading=…)``, else ``aim``), ``aim`` (the arrival heading is free, and
         Qθ weighs the robot's aim at the target, forward or backward, so that
         a lateral error is one it can drive off, :func:`.ocp.state_residual`)
         or ``target`` (``Point.heading`` weighted by Qθ). Trajectories always
@@ -119,7 +121,7 @@ class NmpcParams:
     solver: NlpSolver = NlpSolver.IPOPT
     compiled: bool = False
     model: ModelKind = ModelKind.KINEMATIC
-    point_heading: PointHeading = PointHeading.AIM
+    point_heading: PointHeading = PointHeading.AUTO
     hold_enter: float = bounded(1.0, 0.0, 3.0, "σ")
     hold_resume: float = bounded(1.0, 0.0, 3.0, "σ")
 
@@ -293,9 +295,13 @@ class PredictiveBase(Controller):
 
 def build_ocp(problem: Problem, params: NmpcParams) -> TrackingOcp:
     """The OCP the nonlinear MPCs solve for ``problem``: at a point target it aims, unless the heading is given."""
-    at_point = terminal.target_of(problem.reference) is not None
+    reference = problem.reference
+    heading_given = isinstance(reference, Point) and reference.heading is not None
+    aim = params.point_heading is PointHeading.AIM or (params.point_heading is PointHeading.AUTO
+                                                       and not heading_given)
+    at_point = terminal.target_of(reference) is not None
     return TrackingOcp.build(problem, params.integrator, params.substeps, params.terminal_weight, params.model,
-                             at_point and params.point_heading is PointHeading.AIM)
+                             at_point and aim)
 
 
 def export_kind(kind: str, ocp: TrackingOcp) -> str:

@@ -9,7 +9,7 @@ from nmpc_khepera.problem import list_problems
 
 
 def test_demo_writes_every_run_and_the_summary(tmp_path, capsys):
-    summary = run_demo(tmp_path / "out", steps=30, workers=1)
+    summary = run_demo(tmp_path / "out", steps=30, workers=2)  # both cores: the longest test
     out = tmp_path / "out"
     rows = {(row["group"], row["controller"]): row for row in csv.DictReader(open(out / "all_controllers" /
                                                                                    "results.csv"))}

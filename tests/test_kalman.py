@@ -274,22 +274,28 @@ def old_update(filter_, t, measurement, command=None):
     return (filter_.pose.copy(), filter_.P.copy(), stale, accepted, rejected)
 
 
-@pytest.mark.parametrize("make", [ReferenceEkf, LinearKf], ids=["reference", "linear"])
-def test_captured_now_or_none_is_bit_identical_to_the_update_without_capture_times(make):
-    # The oracle's correction is numpy's: bit for bit it is the reference filter's (the generated one: below).
-    rng = np.random.default_rng(2)
-    settings = KalmanSettings(reacquire_after=3, stale_after=0.05)
-    oracle, unstamped, stamped = make(settings), make(settings), make(settings)
+def _noisy_drive(steps: int, nan_frames: bool, seed: int = 2):
+    """(t, z, command) of a random drive: uneven sampling, missing frames, outliers and (optionally) NaN frames."""
+    rng = np.random.default_rng(seed)
     pose, t = np.zeros(3), 0.0
-    for k in range(1500):
+    for k in range(steps):
         t += rng.uniform(0.005, 0.02)
         command = Command(rng.uniform(-0.1, 0.2), rng.uniform(-2, 2)) if k else None
         if command is not None:
             pose = arc(pose, command.v, command.omega, 0.01)
         draw = rng.random()
         z = None if draw < 0.1 else pose + rng.normal(0, [5e-4, 5e-4, 0.02]) + (0.05 if draw < 0.15 else 0.0)
-        if draw > 0.98:
+        if nan_frames and draw > 0.98:
             z = np.array([np.nan, 0.0, 0.0])
+        yield t, z, command
+
+
+@pytest.mark.parametrize("make", [ReferenceEkf, LinearKf], ids=["reference", "linear"])
+def test_captured_now_or_none_is_bit_identical_to_the_update_without_capture_times(make):
+    # The oracle's correction is numpy's: bit for bit it is the reference filter's (the generated one: below).
+    settings = KalmanSettings(reacquire_after=3, stale_after=0.05)
+    oracle, unstamped, stamped = make(settings), make(settings), make(settings)
+    for t, z, command in _noisy_drive(1500, nan_frames=True):
         expected = old_update(oracle, t, z, command)
         for filter_, captured_at in ((unstamped, None), (stamped, t)):
             estimate = filter_.update(t, z, command, captured_at=captured_at)
@@ -461,17 +467,9 @@ def test_the_generated_functions_follow_the_settings():
 
 
 def test_the_generated_update_is_bit_identical_with_capture_time_now_or_none():
-    rng = np.random.default_rng(2)
     settings = KalmanSettings(reacquire_after=3, stale_after=0.05)
     unstamped, stamped = PoseEkf(settings), PoseEkf(settings)
-    pose, t = np.zeros(3), 0.0
-    for k in range(500):
-        t += rng.uniform(0.005, 0.02)
-        command = Command(rng.uniform(-0.1, 0.2), rng.uniform(-2, 2)) if k else None
-        if command is not None:
-            pose = arc(pose, command.v, command.omega, 0.01)
-        draw = rng.random()
-        z = None if draw < 0.1 else pose + rng.normal(0, [5e-4, 5e-4, 0.02]) + (0.05 if draw < 0.15 else 0.0)
+    for t, z, command in _noisy_drive(500, nan_frames=False):
         first, second = unstamped.update(t, z, command), stamped.update(t, z, command, captured_at=t)
         assert np.array_equal(first.pose, second.pose) and np.array_equal(first.covariance, second.covariance)
         assert (first.stale, first.accepted, first.rejected) == (second.stale, second.accepted, second.rejected)

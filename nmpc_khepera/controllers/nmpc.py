@@ -173,8 +173,14 @@ class Plan:
     def shifted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """States and inputs re-sampled on the grid t + j·h (holding the ends)."""
         s = self.index(t)
-        nodes = np.arange(len(self.X))
-        X = np.column_stack([np.interp(nodes + s, nodes, self.X[:, i]) for i in range(self.X.shape[1])])
+        last = len(self.X) - 1
+        q = np.arange(last + 1) + s
+        # np.interp's own arithmetic on unit-spaced nodes, every column at once: (f[j+1] − f[j])·(q − j) + f[j],
+        # the ends held.
+        j = np.clip(np.floor(q).astype(int), 0, max(last - 1, 0))
+        X = (self.X[j + 1] - self.X[j]) * (q - j)[:, None] + self.X[j]
+        X[q >= last] = self.X[last]
+        X[q <= 0] = self.X[0]
         idx = np.minimum(np.floor(np.arange(len(self.U)) + s + 1e-9).astype(int), len(self.U) - 1)
         return X, self.U[idx]
 
@@ -195,6 +201,8 @@ class PredictiveBase(Controller):
         # u0 is a (v, ω); the model's input holding it is the same for the kinematic model.
         self._u_prev = np.linalg.solve(self._to_unicycle, np.asarray(problem.u0, dtype=float))
         self.plan: Plan | None = None
+        self._sampled: Reference | None = None  # the reference that _sampler samples
+        self._sampler: FastFunction | None = None
         # The dynamic model's wheel speeds are not measured: they are predicted from the commands sent
         # with the motors' exact step (an open-loop observer; the motors' lag is stable and fast).
         self._dynamic = self.ocp.model.kind is ModelKind.DYNAMIC
@@ -252,12 +260,27 @@ class PredictiveBase(Controller):
         return self._send(u, Status.OK, iterations, elapsed)
 
     def preview(self, t: float, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
-        """Reference poses at t + j·h (j = 0 … Np) and the model inputs holding the reference (j = 0 … Np−1)."""
-        sample = reference.sample(t + self._h * np.arange(self._Np + 1))
-        unicycle = np.column_stack([sample.v, sample.omega])[:-1]
+        """Reference poses at t + j·h (j = 0 … Np) and the model inputs holding the reference (j = 0 … Np−1).
+
+        The reference's function is mapped over the horizon once per reference: the same evaluation as
+        :meth:`Reference.sample` (so the same numbers), without its conversions.
+        """
+        steps = np.arange(self._Np + 1)
+        if type(reference).sample is not Reference.sample:  # a reference that samples itself its own way
+            sample = reference.sample(t + self._h * steps)
+            poses, unicycle = sample.pose, np.column_stack([sample.v, sample.omega])[:-1]
+        else:
+            if reference is not self._sampled or self._sampler is None:
+                times = ca.MX.sym("t", 1, self._Np + 1)
+                mapped = ca.densify(reference.function.map(self._Np + 1)(times))  # structural zeros as zeros
+                self._sampler = FastFunction(ca.Function("preview", [times], [mapped]))
+                self._sampled = reference
+            # The output (9, Np+1) column-major: one row of (x, y, θ, v, ω, …) per time.
+            values = self._sampler(t + self._h * steps)[0].reshape(self._Np + 1, -1)
+            poses, unicycle = values[:, :NX].copy(), values[:-1, NX:NX + 2].copy()
         if not self._dynamic:
-            return sample.pose, unicycle
-        return sample.pose, np.asarray(self.ocp.model.input_reference(unicycle.T)).T
+            return poses, unicycle
+        return poses, np.asarray(self.ocp.model.input_reference(unicycle.T)).T
 
     def initial_guess(self, t: float, x_hat: np.ndarray, poses: np.ndarray,
                       inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -351,28 +374,6 @@ class Nmpc(PredictiveBase):
         self._qp_interrupted = osqp_interrupt_flag(CASADI_OSQP_LIBRARY) if osqp_inside else None
         # Without move blocking w is (X_j, U_j) row by row, then X_Np: packing is a reshape.
         self._stage_rows = self._Nc == self._Np - 1
-        self._preview_steps = np.arange(self._Np + 1)
-        self._sampled: Reference | None = None  # the reference that _sampler samples
-        self._sampler: FastFunction | None = None
-
-    def preview(self, t: float, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`PredictiveBase.preview`, with the reference's function mapped over the horizon once.
-
-        The same evaluation as :meth:`Reference.sample` (so the same numbers), without its conversions.
-        """
-        if type(reference).sample is not Reference.sample:
-            return super().preview(t, reference)
-        if reference is not self._sampled or self._sampler is None:
-            times = ca.MX.sym("t", 1, self._Np + 1)
-            mapped = ca.densify(reference.function.map(self._Np + 1)(times))  # structural zeros as zeros
-            self._sampler = FastFunction(ca.Function("preview", [times], [mapped]))
-            self._sampled = reference
-        # The output (9, Np+1) column-major: one row of (x, y, θ, v, ω, …) per time.
-        values = self._sampler(t + self._h * self._preview_steps)[0].reshape(self._Np + 1, -1)
-        poses, unicycle = values[:, :NX].copy(), values[:-1, NX:NX + 2].copy()
-        if not self._dynamic:
-            return poses, unicycle
-        return poses, np.asarray(self.ocp.model.input_reference(unicycle.T)).T
 
     def _check_fatrop(self, problem: Problem) -> None:
         """Refuse what breaks fatrop's stage structure (move blocking) or cannot be generated."""
@@ -383,23 +384,6 @@ class Nmpc(PredictiveBase):
         if Nc != Np - 1:
             raise ProblemError(f"controller.solver: fatrop needs horizon.Nc = horizon.Np − 1 (no move blocking), "
                                f"got Nc={Nc} Np={Np}; valid: horizon.Nc={Np - 1} or controller.solver=ipopt")
-
-    def initial_guess(self, t: float, x_hat: np.ndarray, poses: np.ndarray,
-                      inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`PredictiveBase.initial_guess`, the shift of the plan vectorised (the same numbers as np.interp)."""
-        plan = self.plan
-        if plan is None or plan.input_at(t) is None:
-            return super().initial_guess(t, x_hat, poses, inputs)
-        s = plan.index(t)
-        last = len(plan.X) - 1
-        q = self._preview_steps + s
-        j = np.minimum(np.floor(q).astype(int), last - 1)
-        # np.interp's own arithmetic on unit-spaced nodes: (f[j+1] − f[j])·(q − j) + f[j]; the end held past it.
-        X = (plan.X[j + 1] - plan.X[j]) * (q - j)[:, None] + plan.X[j]
-        X[q >= last] = plan.X[last]
-        X[0] = x_hat
-        idx = np.minimum(np.floor(self._preview_steps[:-1] + s + 1e-9).astype(int), len(plan.U) - 1)
-        return X, plan.U[idx]
 
     def _solver_call(self, solver: ca.Function) -> FastFunction:
         """``(w0, p, lam_g0) -> (w, lam_g)``: one call of ``solver`` with the OCP's constant bounds."""

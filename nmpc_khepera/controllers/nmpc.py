@@ -372,8 +372,6 @@ class Nmpc(PredictiveBase):
         self._lam_g: np.ndarray = np.zeros(len(self._lbg))  # nlpsol's own default
         osqp_inside = kind is NlpSolver.SQP_OSQP and not self.params.compiled
         self._qp_interrupted = osqp_interrupt_flag(CASADI_OSQP_LIBRARY) if osqp_inside else None
-        # Without move blocking w is (X_j, U_j) row by row, then X_Np: packing is a reshape.
-        self._stage_rows = self._Nc == self._Np - 1
 
     def _check_fatrop(self, problem: Problem) -> None:
         """Refuse what breaks fatrop's stage structure (move blocking) or cannot be generated."""
@@ -432,20 +430,6 @@ class Nmpc(PredictiveBase):
         raise_if_interrupted(stats, where, self._qp_interrupted)
         return w, lam_g, stats
 
-    def _join(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """:meth:`OcpLayout.join`, a reshape when every stage has its own input."""
-        if not self._stage_rows:
-            return self.ocp.layout.join(X, U)
-        return np.concatenate([np.hstack([X[:-1], U[:self._Np]]).ravel(), X[-1]])
-
-    def _split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`OcpLayout.split` into new arrays (``w`` may be the solver call's buffer)."""
-        if not self._stage_rows:
-            return self.ocp.layout.split(w)
-        nx = self.ocp.nx
-        stages = w[:-nx].reshape(self._Np, nx + self.ocp.nu)
-        return np.vstack([stages[:, :nx], w[-nx:]]), stages[:, nx:].copy()
-
     def _step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         started = time.perf_counter()
         held = self.hold_command(t, x_hat, reference)
@@ -455,7 +439,7 @@ class Nmpc(PredictiveBase):
         poses, inputs = self.preview(t, reference)
         X0, U0 = self.initial_guess(t, x_hat, poses, inputs)
         p = np.concatenate([x_hat, poses.ravel(), inputs.ravel(), self._u_prev])  # TrackingOcp.parameters
-        w, lam_g, stats = self._solve(self._join(X0, U0), p)
+        w, lam_g, stats = self._solve(self.ocp.layout.join(X0, U0), p)
         if self.params.compiled:
             g = self._constraints(w, p)[0]
             feasible = np.all(np.isfinite(g)) and np.all(g >= self._lbg - 1e-6) and np.all(g <= self._ubg + 1e-6)
@@ -464,6 +448,6 @@ class Nmpc(PredictiveBase):
         if not stats.get("success", False) or not np.all(np.isfinite(w)):
             status = Status.MAX_ITER if "Maximum" in str(stats.get("return_status", "")) else Status.FALLBACK
             return self.fallback(t, status, iterations, started)
-        X, U = self._split(w)
+        X, U = self.ocp.layout.split(w)
         self._lam_g = lam_g.copy()  # rebound, not changed in place (Controller.feedback's snapshot)
         return self.accept(t, X, U, iterations, started)

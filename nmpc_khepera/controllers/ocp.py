@@ -81,12 +81,17 @@ class OcpLayout:
 
     def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """States (Np+1, nx) and stage inputs (Np, nu) of a decision vector."""
+        if self.Nc == self.Np - 1:  # every stage has its own input: (X_j, U_j) row by row, then X_Np
+            stages = w[: -self.nx].reshape(self.Np, self.nx + self.nu)
+            return np.vstack([stages[:, : self.nx], w[-self.nx :]]), stages[:, self.nx :].copy()
         X = np.array([w[self.state_index(j)] for j in range(self.Np + 1)])
         U = np.array([w[self.input_index(j)] for j in range(self.Np)])
         return X, U
 
     def join(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """The decision vector of states (Np+1, nx) and inputs (≥ Nc+1, nu)."""
+        if self.Nc == self.Np - 1:  # a reshape: (X_j, U_j) row by row, then X_Np
+            return np.concatenate([np.hstack([X[:-1], U[: self.Np]]).ravel(), X[-1]])
         w = np.zeros(self.n_w)
         for j in range(self.Np + 1):
             w[self.state_index(j)] = X[j]

@@ -23,7 +23,7 @@ from .errors import ProblemError, UnknownNameError
 from .model import AXLE_LENGTH_M, MAX_WHEEL_SPEED_M_S, Motors
 from .references import Reference, make_reference
 from .settings_text import OPEN_SECTIONS, coerce, parse_assignments
-from .world import BODY_RADIUS_M, Arena
+from .world import BODY_RADIUS_M, Arena, Obstacle
 
 Vector = tuple[float, ...]
 #: A ``controller.<param>`` value: checked and converted by the controller's ``Params``.
@@ -260,6 +260,13 @@ class Problem:
         (the default) is an open table. ``--set arena=X_MIN,X_MAX,Y_MIN,Y_MAX``
         (m), ``arena.x_max=0.3``, ``arena=none``. The start pose's body must
         lie inside it.
+    obstacles : tuple of Obstacle
+        Round obstacles on the table (:class:`~nmpc_khepera.world.Obstacle`,
+        m), in the arena's world: a physical contact for the twin and the
+        emulator, seen by the IR sensors, drawn by the synthetic camera, and
+        soft constraints of the constrained controllers (docs/design.md §3.10).
+        ``--set obstacles=X,Y,R;X,Y,R`` (m), ``obstacles=none``. The start
+        pose's body must be clear of each, and each must lie inside the arena.
     """
 
     name: str
@@ -282,6 +289,7 @@ class Problem:
     solver: dict[str, SolverOption] = field(default_factory=dict)
     tuning: dict[str, Mapping[str, Any]] = field(default_factory=dict)
     arena: Arena | None = None
+    obstacles: tuple[Obstacle, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.reference, Reference):
@@ -320,6 +328,15 @@ class Problem:
             if not arena.contains(x0[0], x0[1], BODY_RADIUS_M):
                 raise ProblemError(f"x0: the start pose ({x0[0]:g}, {x0[1]:g}) is outside the arena "
                                    f"{arena.describe()} (the body, radius {BODY_RADIUS_M:g} m, must fit)")
+        obstacles = coerce("obstacles", tuple[Obstacle, ...], self.obstacles)
+        object.__setattr__(self, "obstacles", obstacles)
+        for i, obstacle in enumerate(obstacles):
+            if self.arena is not None and not self.arena.contains(obstacle.x, obstacle.y, obstacle.radius):
+                raise ProblemError(f"obstacles[{i}]: {obstacle.describe()} is not inside the arena "
+                                   f"{self.arena.describe()}")
+            if obstacle.clearance(x0[0], x0[1]) < 0:
+                raise ProblemError(f"x0: the start pose ({x0[0]:g}, {x0[1]:g}) is inside obstacles[{i}] "
+                                   f"{obstacle.describe()} (the body, radius {BODY_RADIUS_M:g} m, must be clear)")
 
     @property
     def prediction_dt(self) -> float:
@@ -448,7 +465,9 @@ def describe_ranges(problem: Problem) -> dict[str, str]:
     """The valid range of every numeric key of ``problems --show``, as validation states it."""
     ranges = {"x0": f"x, y in [−{WORLD_M:g}, {WORLD_M:g}] m, θ in [−{HEADING_RAD:g}, {HEADING_RAD:g}] rad",
               "u0": "v in [−10, 10] m/s, ω in [−100, 100] rad/s",
-              "arena": f"X_MIN,X_MAX,Y_MIN,Y_MAX in [−{WORLD_M:g}, {WORLD_M:g}] m, or none"}
+              "arena": f"X_MIN,X_MAX,Y_MIN,Y_MAX in [−{WORLD_M:g}, {WORLD_M:g}] m, or none",
+              "obstacles": f"X,Y,R;X,Y,R… with x, y in [−{WORLD_M:g}, {WORLD_M:g}] m and R in (0, {WORLD_M:g}] m, "
+                           f"or none"}
 
     def walk(value: Any, prefix: str) -> None:
         for item in dataclasses.fields(value):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import re
 import types
 import typing
 from typing import Any, Iterable, Mapping
@@ -26,7 +27,7 @@ from typing import Any, Iterable, Mapping
 from .errors import ProblemError
 from .model import Motors
 from .references import make_reference
-from .world import Arena
+from .world import Arena, Obstacle
 
 Vector = tuple[float, ...]
 
@@ -111,6 +112,8 @@ def coerce(key: str, hint: Any, value: Any) -> Any:
         elif _is_number(value) and (hint is float or isinstance(value, int)):
             return hint(value)  # an int widens to a float; a float is no integer
         raise ProblemError(f"{key}: expected {what}, got {value!r}")
+    if origin is tuple and args and args[0] is Obstacle:
+        return _obstacles(key, value)
     if origin is tuple:
         values = parse_value(text) if text is not None else value
         values = values if isinstance(values, (tuple, list)) else (values,)
@@ -139,6 +142,30 @@ def coerce(key: str, hint: Any, value: Any) -> Any:
     if text is not None:
         raise ProblemError(f"{key}: cannot be set from the command line")
     return value
+
+
+def _obstacles(key: str, value: Any) -> tuple[Obstacle, ...]:
+    """Obstacles from ``X,Y,R;X,Y,R`` text (``none`` or empty: none) or from typed values (Obstacle or 3 numbers)."""
+    if isinstance(value, str):
+        text = value.strip()
+        if text.lower() in ("", "none", "null"):
+            return ()
+        # ';' on the command line; '|' in the overrides column of results.csv, whose pairs ';' separates.
+        items: list[Any] = [parse_value(part) for part in re.split(r"[;|]", text) if part.strip()]
+    elif isinstance(value, Obstacle):
+        items = [value]
+    else:
+        items = list(value)
+    obstacles = []
+    for i, item in enumerate(items):
+        if isinstance(item, Obstacle):
+            obstacles.append(item)
+            continue
+        if not (isinstance(item, (tuple, list)) and len(item) == 3 and all(_is_number(v) for v in item)):
+            raise ProblemError(f"{key}[{i}]: expected 3 comma-separated numbers X,Y,R in m "
+                               f"(obstacles separated by ';'), got {item!r}")
+        obstacles.append(Obstacle(*(float(v) for v in item)))
+    return tuple(obstacles)
 
 
 def _hint(root: Any, key: str, reference: Any) -> Any:
@@ -203,6 +230,8 @@ def format_value(value: Any) -> str:
         return str(value.value)
     if isinstance(value, Arena):
         value = (value.x_min, value.x_max, value.y_min, value.y_max)
+    if isinstance(value, tuple) and value and all(isinstance(v, Obstacle) for v in value):
+        return ";".join(f"{o.x:g},{o.y:g},{o.radius:g}" for o in value)
     if isinstance(value, tuple):
         return ",".join(f"{v:g}" for v in value)
     if isinstance(value, float):
@@ -216,6 +245,10 @@ def render(changes: Mapping[str, Any]) -> str:
     def exact(value: Any) -> str:
         if isinstance(value, Arena):
             value = (value.x_min, value.x_max, value.y_min, value.y_max)
+        if isinstance(value, Obstacle):
+            value = (value.x, value.y, value.radius)
+        if isinstance(value, tuple) and value and all(isinstance(v, Obstacle) for v in value):
+            return "|".join(exact(v) for v in value)
         if isinstance(value, tuple):
             return ",".join(exact(v) for v in value)
         if isinstance(value, float):

@@ -100,6 +100,47 @@ class Arena:
         return -math.hypot(dx, dy)
 
 
+#: An obstacle's radius range, m: a post of up to a metre (``bounded`` without a default: every field is given).
+_RADIUS = {"range": Range(0.0, WORLD_M, "m", low_open=True)}
+#: An obstacle centre's range, m.
+_CENTRE = {"range": Range(-WORLD_M, WORLD_M, "m")}
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A round obstacle (a post, a cup) on the table: a disc of ``radius`` centred at (x, y), in m, world frame.
+
+    The body clears it when the centres are at least ``radius`` + :data:`BODY_RADIUS_M` apart. Like the
+    walls it is a physical contact for the twin and the emulator, and what the IR sensors see; the
+    constrained controllers keep a margin from it (docs/design.md §3.10).
+
+    Raises
+    ------
+    ProblemError
+        A centre out of [−WORLD_M, WORLD_M] or a radius ≤ 0, naming the field.
+    """
+
+    x: float = field(metadata=_CENTRE)
+    y: float = field(metadata=_CENTRE)
+    radius: float = field(metadata=_RADIUS)
+
+    def __post_init__(self) -> None:
+        for name in ("x", "y", "radius"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ProblemError(f"obstacles.{name}: must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        check_ranges(self, "obstacles.")
+
+    def describe(self) -> str:
+        """The obstacle as people read it: ``(x, y) r = radius m``."""
+        return f"({self.x:g}, {self.y:g}) m, radius {self.radius:g} m"
+
+    def clearance(self, x: float, y: float, radius: float = BODY_RADIUS_M) -> float:
+        """Gap between a disc of ``radius`` at (x, y) and the obstacle, m: negative when they overlap."""
+        return math.hypot(x - self.x, y - self.y) - self.radius - radius
+
+
 def contact(arena: Arena | None, pose: np.ndarray, radius: float = BODY_RADIUS_M) -> tuple[np.ndarray, bool]:
     """The pose held inside the walls: the walls as a physical contact.
 
@@ -216,5 +257,5 @@ def proximity(arena: Arena | None, pose, rng: np.random.Generator | None = None,
     return tuple(int(v) for v in np.clip(np.rint(readings), 0, PROXIMITY_MAX))
 
 
-__all__ = ["BODY_RADIUS_M", "PROXIMITY_ANGLES_RAD", "PROXIMITY_RANGE_M", "Arena", "contact", "proximity",
+__all__ = ["BODY_RADIUS_M", "PROXIMITY_ANGLES_RAD", "PROXIMITY_RANGE_M", "Arena", "Obstacle", "contact", "proximity",
            "response", "sensor_distances"]

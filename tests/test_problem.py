@@ -292,3 +292,49 @@ def test_arena_from_a_problem_file_and_shown(tmp_path, capsys):
     assert "arena.x_min = -0.3  # in [-100, 100] m" in out and "arena.y_max = 0.25" in out
     assert main(["problems", "--show", "sine"]) == 0
     assert "arena = none  # X_MIN,X_MAX,Y_MIN,Y_MAX" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------
+# Obstacles (nmpc_khepera.world.Obstacle)
+# --------------------------------------------------------------------------
+
+def test_obstacles_are_a_problem_field_none_by_default():
+    from nmpc_khepera.problem import Obstacle
+
+    assert Problem(name="p", reference=Sine()).obstacles == ()
+    posts = (Obstacle(0.3, 0.05, 0.02), Obstacle(0.6, -0.05, 0.015))
+    assert Problem(name="p", reference=Sine(), obstacles=posts).obstacles == posts
+    # Three numbers per obstacle are accepted as typed values too.
+    assert Problem(name="p", reference=Sine(), obstacles=((0.3, 0.05, 0.02),)).obstacles == posts[:1]
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("obstacles=0.3,0.05", r"^obstacles\[0\]: expected 3 comma-separated numbers X,Y,R"),
+    ("obstacles=0.3,0.05,0", r"^obstacles\.radius: must be in \(0, 100\] m, got 0"),
+    ("obstacles=0.3,0.05,-0.01", r"^obstacles\.radius: must be in \(0, 100\] m"),
+    ("obstacles=0.3,0.05,0.02;a,b,c", r"^obstacles\[1\]: expected 3 comma-separated numbers"),
+    ("obstacles=200,0,0.02", r"^obstacles\.x: must be in \[-100, 100\] m"),
+    ("obstacles=0.07,0.04,0.01", r"^x0: the start pose \(0\.06, 0\.04\) is inside obstacles\[0\]"),
+])
+def test_bad_obstacles_are_one_line(assignment, message):
+    with pytest.raises(ProblemError, match=message):
+        apply_overrides(load_problem("sine"), [assignment])
+
+
+def test_an_obstacle_outside_the_arena_is_one_line():
+    with pytest.raises(ProblemError, match=r"^obstacles\[0\]: \(0\.7, 0\) m, radius 0\.01 m is not inside the arena"):
+        apply_overrides(load_problem("sine"), ["arena=-0.1,0.5,-0.3,0.3", "obstacles=0.7,0,0.01"])
+
+
+def test_set_obstacles_round_trip():
+    from nmpc_khepera.problem import Obstacle
+    from nmpc_khepera.settings_text import parse_assignments, render
+
+    problem = apply_overrides(load_problem("sine"), ["obstacles=0.3,0.05,0.02;0.6,-0.05,0.015"])
+    assert problem.obstacles == (Obstacle(0.3, 0.05, 0.02), Obstacle(0.6, -0.05, 0.015))
+    assert dict(describe(problem))["obstacles"] == "0.3,0.05,0.02;0.6,-0.05,0.015"
+    assert dict(describe(load_problem("sine")))["obstacles"] == ""
+    # The results.csv form parses back to the same obstacles.
+    text = render({"obstacles": problem.obstacles})
+    assert parse_assignments(problem, text.split(";")) == {"obstacles": problem.obstacles}
+    assert apply_overrides(problem, ["obstacles=none"]).obstacles == ()

@@ -70,7 +70,8 @@ class Result:
         """
         folder = Path(folder)
         with atomic_directory(folder, "folder") as scratch:
-            write_run(scratch, self.trajectory, self.metrics, f"{self.problem.name}: {self.controller}")
+            write_run(scratch, self.trajectory, self.metrics, f"{self.problem.name}: {self.controller}",
+                      self.problem.arena, self.problem.obstacles)
         return folder
 
 

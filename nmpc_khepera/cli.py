@@ -286,7 +286,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     trajectory, metrics = _simulate_one(problem, args.controller, args.seed)
     metrics["seed"] = args.seed
     with atomic_directory(out) as scratch:
-        write_run(scratch, trajectory, metrics, f"{problem.name}: {args.controller}")
+        write_run(scratch, trajectory, metrics, f"{problem.name}: {args.controller}", problem.arena, problem.obstacles)
     if args.json:
         print(jsonio.dumps(metrics))
     else:
@@ -310,7 +310,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
             trajectory.write_csv(scratch / f"trajectory-{name}.csv")
             jsonio.write(scratch / f"metrics-{name}.json", metrics)
         plot_all([(name, trajectory) for name, trajectory, _ in results], scratch, f"{problem.name}: comparison",
-                 wheel_limit=problem.limits.wheel_speed)
+                 wheel_limit=problem.limits.wheel_speed, arena=problem.arena, obstacles=problem.obstacles)
         (scratch / "comparison.md").write_text(f"# {problem.name}: {problem.description}\n\n{table}")
     print(table, end="")
     print(f"wrote {out}/", file=sys.stderr)
@@ -454,7 +454,7 @@ def _robot_link(args: argparse.Namespace, problem: Problem, x0=None, camera=None
                            f"got {args.baud}")
     emulator = EmulatorProcess(problem.twin, problem.model.axle_length, x0 if x0 is not None else (0.0, 0.0, 0.0),
                                seed=args.seed, baudrate=args.baud, arena=problem.arena, wheel_pi=problem.wheel_pi,
-                               camera=camera, fps=fps) if args.emulate else None
+                               camera=camera, fps=fps, obstacles=problem.obstacles) if args.emulate else None
     try:
         if emulator is not None:
             emulator.start()
@@ -575,7 +575,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
             record.trajectory.write_csv(scratch / "trajectory.csv")
             jsonio.write(scratch / "metrics.json", metrics)
         else:
-            write_run(scratch, record.trajectory, metrics, f"{problem.name}: {args.controller} ({metrics['plant']})")
+            write_run(scratch, record.trajectory, metrics, f"{problem.name}: {args.controller} ({metrics['plant']})",
+                      problem.arena, problem.obstacles)
         jsonio.write(scratch / "run.json", summary)
     print(jsonio.dumps(summary))
     if record.interrupted:

@@ -19,11 +19,16 @@ class Status(enum.Enum):
 
 @dataclass(frozen=True)
 class SolveInfo:
-    """Solver report for one step: status, iteration count and solve time (s)."""
+    """Solver report for one step: status, iteration count, solve time (s) and the keep-out slack used (m).
+
+    ``slack_m`` is the largest slack of the step's soft keep-out rows (obstacles, walls): how far, in m,
+    the plan lets the body into a keep-out zone; 0 for controllers without such rows.
+    """
 
     status: Status = Status.OK
     iterations: int = 0
     solve_time_s: float = 0.0
+    slack_m: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -267,6 +267,7 @@ class Recorder:
         self.applied = np.zeros((n, 2))
         self.solve_times = np.zeros(n)
         self.iterations = np.zeros(n, dtype=int)
+        self.slack = np.zeros(n)
         self.statuses = np.full(n, Status.STOPPED.value, dtype=object)
         self.measured = np.full((n, 3), np.nan)
         self.estimated = np.full((n, 3), np.nan)
@@ -282,6 +283,7 @@ class Recorder:
         self.applied[k] = wheels
         self.solve_times[k] = command.info.solve_time_s or timing["feedback_time_s"]
         self.iterations[k] = command.info.iterations
+        self.slack[k] = command.info.slack_m
         diverged = command.info.status is Status.DIVERGED
         self.statuses[k] = command.info.status.value if sensed.usable or diverged else Status.STOPPED.value
         for name, value in timing.items():
@@ -304,11 +306,12 @@ class Recorder:
         return _trajectory(problem, times, self.states[:n], self.commands[:n], self.applied[:n],
                            self.solve_times[:n], self.iterations[:n], self.statuses[:n],
                            self.measured[:n], self.estimated[:n],
-                           {name: values[:n] for name, values in self.timing.items()})
+                           {name: values[:n] for name, values in self.timing.items()},
+                           self.slack[:n] if problem.obstacles or problem.arena is not None else None)
 
 
 def _trajectory(problem, times, states, commands, applied, solve_times, iterations, statuses, measured=None,
-                estimated=None, timing=None) -> Trajectory:
+                estimated=None, timing=None, slack=None) -> Trajectory:
     """The record of a run; ``commands`` are (v, ω) as commanded, ``applied`` the plant's wheel speeds."""
     reference = problem.reference
     sample = reference.sample(times)
@@ -319,7 +322,7 @@ def _trajectory(problem, times, states, commands, applied, solve_times, iteratio
         v=commands[:, 0], omega=commands[:, 1], v_left=wheels[:, 0], v_right=wheels[:, 1],
         solve_time_s=solve_times, status=statuses, iterations=iterations,
         v_ref=sample.v, omega_ref=sample.omega, v_left_applied=applied[:, 0], v_right_applied=applied[:, 1],
-        measured=measured, estimated=estimated, timing=timing,
+        measured=measured, estimated=estimated, timing=timing, slack=slack,
     )  # fmt: skip
 
 

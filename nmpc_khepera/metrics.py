@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 
 import numpy as np
 
 from .command import Status
 from .model import AXLE_LENGTH_M, SPEED_UNIT_M_S, wrap_angle
 from .trajectory import Trajectory
-from .world import BODY_RADIUS_M, Arena
+from .world import BODY_RADIUS_M, Arena, Obstacle, obstacle_clearance
 
 #: Timing metrics, left out when runs are compared for equality: the solve times depend on the machine.
 #: Every ``*_time_*`` key counts as timing, also the (simulated) settling time.
@@ -106,7 +107,7 @@ class Outcome(enum.Enum):
 
     ``DIVERGED``: the loop found it diverged and stopped it (a status ``diverged``,
     :mod:`nmpc_khepera.divergence`). ``COLLISION``: the body touched a wall of the
-    arena. ``REACHED``: a point target reached and held (:func:`reached`).
+    arena or an obstacle. ``REACHED``: a point target reached and held (:func:`reached`).
     ``TRACKING``: bounded, not at a point target, or following a trajectory.
     ``NOT_APPLICABLE``: written by sweeps for a controller/problem pair that does not
     apply (no run); :func:`outcome` never returns it.
@@ -125,7 +126,7 @@ REACHED_WITHIN_M = 0.005
 REACHED_AT_REST_S = 1.0
 #: The tighter band of ``time_to_1mm_s``, m.
 FINE_BAND_M = 0.001
-#: A body this close to a wall (or past it) touches it, m (as :func:`nmpc_khepera.world.contact`).
+#: A body this close to a wall or an obstacle (or past it) touches it, m (as :func:`nmpc_khepera.world.contact`).
 CONTACT_TOLERANCE_M = 1e-9
 
 
@@ -193,7 +194,22 @@ def touched_wall(trajectory: Trajectory, arena: Arena | None, radius: float = BO
     return bool(np.any(touching))
 
 
-def outcome(trajectory: Trajectory, reference_kind: str | None = None, arena: Arena | None = None) -> Outcome:
+def min_clearance(trajectory: Trajectory, obstacles: Sequence[Obstacle],
+                  radius: float = BODY_RADIUS_M) -> float | None:
+    """The smallest gap between the body (a disc of ``radius``, m) and any obstacle over the recorded poses, m.
+
+    :func:`nmpc_khepera.world.obstacle_clearance` at every row: negative where the body overlaps an
+    obstacle. None without obstacles, or when no row has a known pose (NaN rows do not count).
+    """
+    if not obstacles:
+        return None
+    gaps = obstacle_clearance(obstacles, trajectory.x, trajectory.y, radius)
+    gaps = gaps[np.isfinite(gaps)]
+    return float(np.min(gaps)) if gaps.size else None
+
+
+def outcome(trajectory: Trajectory, reference_kind: str | None = None, arena: Arena | None = None,
+            obstacles: Sequence[Obstacle] = ()) -> Outcome:
     """The run's :class:`Outcome`, the first that holds of: diverged, collision, reached, tracking.
 
     Parameters
@@ -202,18 +218,22 @@ def outcome(trajectory: Trajectory, reference_kind: str | None = None, arena: Ar
     reference_kind : str, optional
         ``Problem.reference.kind``; see :func:`is_point_target` without it.
     arena : Arena, optional
-        ``Problem.arena``; None (an open table): no collision.
+        ``Problem.arena``; None (an open table): no wall to touch.
+    obstacles : sequence of Obstacle
+        ``Problem.obstacles``.
 
     Returns
     -------
     Outcome
         ``DIVERGED`` if any row has status ``diverged``; ``COLLISION`` if the body
-        touched a wall (:func:`touched_wall`); for a point target ``REACHED`` if
+        touched a wall (:func:`touched_wall`) or an obstacle (a :func:`min_clearance`
+        ≤ :data:`CONTACT_TOLERANCE_M`); for a point target ``REACHED`` if
         :func:`reached`, else ``TRACKING``; ``TRACKING`` for a trajectory.
     """
     if np.any(trajectory.status.astype(str) == Status.DIVERGED.value):
         return Outcome.DIVERGED
-    if touched_wall(trajectory, arena):
+    clearance = min_clearance(trajectory, obstacles)
+    if touched_wall(trajectory, arena) or (clearance is not None and clearance <= CONTACT_TOLERANCE_M):
         return Outcome.COLLISION
     if is_point_target(trajectory, reference_kind) and reached(trajectory):
         return Outcome.REACHED
@@ -239,7 +259,8 @@ def _time_in_band(t: np.ndarray, position: np.ndarray, band: float) -> float | N
 
 def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
                     wheel_limit: float = float("inf"), pose_source: str = "truth",
-                    reference_kind: str | None = None, arena: Arena | None = None) -> dict:
+                    reference_kind: str | None = None, arena: Arena | None = None,
+                    obstacles: Sequence[Obstacle] = ()) -> dict:
     """The ``metrics.json`` object of a run (docs/design.md §6.5).
 
     Parameters
@@ -260,6 +281,8 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         (:func:`is_point_target` decides without it).
     arena : Arena, optional
         ``Problem.arena``, for ``outcome``'s ``collision``.
+    obstacles : sequence of Obstacle
+        ``Problem.obstacles``, for ``outcome``'s ``collision`` and ``min_clearance_m``.
 
     Returns
     -------
@@ -271,7 +294,9 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         commands, ``effort_m2_s`` ∫ V_l² + V_r² dt of the applied wheel speeds
         (:func:`wheel_effort`), both m²/s. ``wheel_sign_changes_last_2s``
         (:func:`wheel_sign_changes`) measures chatter near the end,
-        ``path_length_m`` (:func:`path_length`) the distance driven. For a
+        ``path_length_m`` (:func:`path_length`) the distance driven,
+        ``min_clearance_m`` (:func:`min_clearance`) the smallest gap between the
+        body and an obstacle (None without obstacles). For a
         point target: ``reached`` (:func:`reached`), ``time_to_5mm_s`` and
         ``time_to_1mm_s``, the time after which the position error stays below
         5 mm, 1 mm (None if it never does); these three are None for a
@@ -300,7 +325,7 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         "plant": plant,
         "steps": len(trajectory) - 1,
         "dt": dt,
-        "outcome": outcome(trajectory, reference_kind, arena).value,
+        "outcome": outcome(trajectory, reference_kind, arena, obstacles).value,
         "rms_position_error_m": float(np.sqrt(np.mean(position**2))),
         "max_position_error_m": float(np.max(position)),
         "final_position_error_m": float(position[-1]),
@@ -311,6 +336,7 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         "time_to_5mm_s": _time_in_band(trajectory.t, position, REACHED_WITHIN_M) if point else None,
         "time_to_1mm_s": _time_in_band(trajectory.t, position, FINE_BAND_M) if point else None,
         "path_length_m": path_length(trajectory),
+        "min_clearance_m": min_clearance(trajectory, obstacles),
         "solve_time_median_s": float(np.median(solve_times)),
         "solve_time_p99_s": float(np.percentile(solve_times, 99)),
         "solve_time_max_s": float(np.max(solve_times)),

@@ -16,6 +16,7 @@ from .metrics import compute_metrics
 from .plotting import plot_all
 from .problem import Problem
 from .trajectory import Trajectory
+from .world import Arena, Obstacle
 
 #: Written into every output folder we create; only a folder that carries it may be replaced.
 MARKER = ".nmpc-khepera-output"
@@ -161,15 +162,17 @@ def run_metrics(problem: Problem, controller: str, trajectory: Trajectory, plant
     """
     return compute_metrics(trajectory, problem.name, controller, plant or problem.plant.value, problem.dt,
                            problem.limits.wheel_speed, pose_source, reference_kind=problem.reference.kind,
-                           arena=problem.arena)
+                           arena=problem.arena, obstacles=problem.obstacles)
 
 
-def write_run(directory: Path, trajectory: Trajectory, metrics: dict, title: str) -> None:
-    """``trajectory.csv``, ``metrics.json`` and the figures of one run."""
+def write_run(directory: Path, trajectory: Trajectory, metrics: dict, title: str, arena: Arena | None = None,
+              obstacles: Sequence[Obstacle] = ()) -> None:
+    """``trajectory.csv``, ``metrics.json`` and the figures of one run (the path over ``arena`` and ``obstacles``)."""
     directory = Path(directory)
     trajectory.write_csv(directory / "trajectory.csv")
     jsonio.write(directory / "metrics.json", metrics)
-    plot_all([(metrics["controller"], trajectory)], directory, title, wheel_limit=metrics["wheel_speed_limit_m_s"])
+    plot_all([(metrics["controller"], trajectory)], directory, title, wheel_limit=metrics["wheel_speed_limit_m_s"],
+             arena=arena, obstacles=obstacles)
 
 
 SUMMARY_COLUMNS = (

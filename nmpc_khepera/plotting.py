@@ -11,6 +11,10 @@ controller family (linear MPC, nonlinear MPC, flatness / EBCUF, baselines;
 see :attr:`nmpc_khepera.controllers.ControllerSpec.family`), split further
 where a family has more runs than a panel holds; every panel draws the
 reference and the target.
+
+Path figures draw the world under the paths: the arena's walls and each
+obstacle, filled, with a dashed circle of radius r + body radius around it:
+where the robot's centre may not go.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import numpy as np  # noqa: E402
 
 from .metrics import tracking_errors  # noqa: E402
 from .trajectory import Trajectory  # noqa: E402
+from .world import BODY_RADIUS_M, Arena, Obstacle  # noqa: E402
 
 Runs = Sequence[tuple[str, Trajectory]]
 
@@ -93,8 +98,34 @@ def _title(panel: str, title: str, default: str) -> str:
     return f"{title}: {panel}" if title else panel
 
 
-def path_figure(runs: Runs, title: str = ""):
-    """XY paths with the reference (dashed), its end or target (cross), start (circle) and end (square) markers."""
+#: Below everything else on the axes: the world the paths run in.
+_WORLD_ZORDER = 0.5
+
+
+def draw_world(ax, arena: Arena | None = None, obstacles: Sequence[Obstacle] = ()) -> None:
+    """Draw the arena's walls (a grey box) and each obstacle on ``ax``, under the paths.
+
+    An obstacle is a filled grey disc (legend "obstacle") inside a dashed circle of radius
+    r + :data:`~nmpc_khepera.world.BODY_RADIUS_M` (legend "body clearance"): where the robot's
+    centre may not go without the body touching it.
+    """
+    if arena is not None:
+        ax.add_patch(plt.Rectangle((arena.x_min, arena.y_min), arena.x_max - arena.x_min, arena.y_max - arena.y_min,
+                                   fill=False, ec="0.35", lw=2.0, zorder=_WORLD_ZORDER, label="arena walls"))
+    for index, obstacle in enumerate(obstacles):
+        first = index == 0  # one legend entry for all the obstacles
+        ax.add_patch(plt.Circle((obstacle.x, obstacle.y), obstacle.radius, fc="0.6", ec="0.3", lw=0.8,
+                                zorder=_WORLD_ZORDER, label="obstacle" if first else None))
+        ax.add_patch(plt.Circle((obstacle.x, obstacle.y), obstacle.radius + BODY_RADIUS_M, fill=False, ec="0.3",
+                                ls="--", lw=0.9, zorder=_WORLD_ZORDER, label="body clearance" if first else None))
+
+
+def path_figure(runs: Runs, title: str = "", arena: Arena | None = None, obstacles: Sequence[Obstacle] = ()):
+    """XY paths with the reference (dashed), its end or target (cross), start (circle) and end (square) markers.
+
+    The arena and the obstacles (``Problem.arena``, ``Problem.obstacles``) are drawn under the
+    paths (:func:`draw_world`).
+    """
     split = panels(runs)
     columns = min(len(split), 2)
     rows = math.ceil(len(split) / columns)
@@ -103,6 +134,7 @@ def path_figure(runs: Runs, title: str = ""):
     for ax in axes.ravel()[len(split):]:
         fig.delaxes(ax)
     for ax, (panel, members) in zip(axes.ravel(), split):
+        draw_world(ax, arena, obstacles)
         ax.plot(first.x_ref, first.y_ref, "k--", lw=1.2, label="reference")
         # A fixed-point reference is a single point: mark where the reference ends (the target).
         ax.plot(first.x_ref[-1], first.y_ref[-1], "kx", ms=9, mew=2, label="reference end")
@@ -188,11 +220,15 @@ FIGURES = ("path.png", "errors.png", "inputs.png")
 
 
 def plot_all(runs: Runs, directory: Path, title: str = "", log_time: bool = False,
-             wheel_limit: float | None = None) -> list[Path]:
-    """Write every figure of :data:`FIGURES` into ``directory``; ``log_time`` for time plots."""
+             wheel_limit: float | None = None, arena: Arena | None = None,
+             obstacles: Sequence[Obstacle] = ()) -> list[Path]:
+    """Write every figure of :data:`FIGURES` into ``directory``; ``log_time`` for time plots.
+
+    ``arena`` and ``obstacles`` are drawn under the paths (:func:`path_figure`).
+    """
     directory = Path(directory)
     figures = (
-        path_figure(runs, title),
+        path_figure(runs, title, arena, obstacles),
         errors_figure(runs, title, log_time),
         inputs_figure(runs, title, log_time, wheel_limit),
     )

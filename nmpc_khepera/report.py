@@ -515,7 +515,8 @@ def write_report(experiment, results: Sequence, directory: Path, report_path: Pa
             if first:
                 folder = directory / f"group_{index:02d}"
                 folder.mkdir(parents=True, exist_ok=True)
-                plot_all(first, folder, group)
+                world = next(iter(by_controller.values()))[0]  # a group runs in one world: its problem's
+                plot_all(first, folder, group, arena=world.arena, obstacles=world.obstacles)
                 section += f"\n![paths]({link}{folder.name}/path.png)\n"
             index += 1
             sections.append(section)

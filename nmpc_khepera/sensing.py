@@ -323,7 +323,7 @@ def synthetic_sensing(problem: Problem, pose_at: Callable[[], np.ndarray], clock
     sample renders the pose at once. Returns the sensing and its frame device.
     """
     model = camera_for(problem)
-    camera = SyntheticCamera(model=model, seed=seed)
+    camera = SyntheticCamera(model=model, seed=seed, obstacles=problem.obstacles)
     device: FrameSource = RenderedFrames(camera, pose_at, clock) if clock is not None else \
         SyntheticFrames(pose_at, camera, fps or default_fps(problem.dt))
     return camera_sensing(problem, device, model, detector), device

@@ -26,7 +26,7 @@ from typing import Any, Iterable, Mapping
 
 from .errors import ProblemError
 from .model import Motors
-from .references import make_reference
+from .references import Points, make_reference, read_points
 from .world import Arena, Obstacle
 
 Vector = tuple[float, ...]
@@ -114,6 +114,8 @@ def coerce(key: str, hint: Any, value: Any) -> Any:
         raise ProblemError(f"{key}: expected {what}, got {value!r}")
     if origin is tuple and args and args[0] is Obstacle:
         return _obstacles(key, value)
+    if hint == Points:
+        return _points(key, value)
     if origin is tuple:
         values = parse_value(text) if text is not None else value
         values = values if isinstance(values, (tuple, list)) else (values,)
@@ -166,6 +168,24 @@ def _obstacles(key: str, value: Any) -> tuple[Obstacle, ...]:
                                f"(obstacles separated by ';'), got {item!r}")
         obstacles.append(Obstacle(*(float(v) for v in item)))
     return tuple(obstacles)
+
+
+def _points(key: str, value: Any) -> Any:
+    """Waypoints from ``X,Y;X,Y`` text or ``@FILE`` (a CSV file of x,y rows); typed pairs pass to the reference."""
+    if not isinstance(value, str):
+        return value  # the reference checks typed pairs
+    text = value.strip()
+    if text.startswith("@"):
+        return read_points(text[1:].strip())
+    points = []
+    # ';' on the command line; '|' in the overrides column of results.csv, as for obstacles.
+    for i, part in enumerate(p for p in re.split(r"[;|]", text) if p.strip()):
+        item = parse_value(part)
+        if not (isinstance(item, tuple) and len(item) == 2):
+            raise ProblemError(f"{key}[{i}]: expected 2 comma-separated numbers X,Y in m (points separated by ';', "
+                               f"or @FILE for a CSV file), got {part.strip()!r}")
+        points.append(item)
+    return tuple(points)
 
 
 def _hint(root: Any, key: str, reference: Any) -> Any:
@@ -232,6 +252,8 @@ def format_value(value: Any) -> str:
         value = (value.x_min, value.x_max, value.y_min, value.y_max)
     if isinstance(value, tuple) and value and all(isinstance(v, Obstacle) for v in value):
         return ";".join(f"{o.x:g},{o.y:g},{o.radius:g}" for o in value)
+    if isinstance(value, tuple) and value and all(isinstance(v, tuple) for v in value):
+        return ";".join(format_value(v) for v in value)  # waypoints
     if isinstance(value, tuple):
         return ",".join(f"{v:g}" for v in value)
     if isinstance(value, float):
@@ -249,6 +271,8 @@ def render(changes: Mapping[str, Any]) -> str:
             value = (value.x, value.y, value.radius)
         if isinstance(value, tuple) and value and all(isinstance(v, Obstacle) for v in value):
             return "|".join(exact(v) for v in value)
+        if isinstance(value, tuple) and value and all(isinstance(v, tuple) for v in value):
+            return "|".join(exact(v) for v in value)  # waypoints
         if isinstance(value, tuple):
             return ",".join(exact(v) for v in value)
         if isinstance(value, float):

@@ -49,6 +49,7 @@ from .plotting import plot_all
 from .problem import Problem, load_problem
 from .settings_text import render
 from .trajectory import Trajectory
+from .world import Arena, Obstacle
 
 log = logging.getLogger(__name__)
 
@@ -126,13 +127,16 @@ class RunResult:
     """What one run produced.
 
     ``trajectory`` is None for a run that was not applicable (``metrics["outcome"] == "not_applicable"``);
-    ``reference_kind`` is the problem's reference kind (``point``, ``sine``, …), for the report's task types.
+    ``reference_kind`` is the problem's reference kind (``point``, ``sine``, …), for the report's task types;
+    ``arena`` and ``obstacles`` its world, drawn under the paths.
     """
 
     spec: RunSpec
     metrics: dict
     trajectory: Trajectory | None
     reference_kind: str | None = None
+    arena: Arena | None = None
+    obstacles: tuple[Obstacle, ...] = ()
 
 
 #: ``metrics["outcome"]`` of a run that was not run because its controller refuses the problem.
@@ -388,7 +392,8 @@ def run_experiment(
             bar.update(finished)
     done = [outcome for outcome in outcomes if outcome is not None]
     assert len(done) == len(specs), "every run finished or the sweep raised"
-    return [RunResult(spec, *outcome, problem.reference.kind) for spec, outcome, (problem, _) in
+    return [RunResult(spec, *outcome, problem.reference.kind, problem.arena, problem.obstacles)
+            for spec, outcome, (problem, _) in
             zip(specs, done, checked)]
 
 
@@ -446,7 +451,8 @@ def write_results(experiment: Experiment, results: Sequence[RunResult], director
         if ran:
             plot_all(first_seed_only([(r.spec.label, r.trajectory) for r in ran if r.trajectory is not None]),
                      folder, f"{experiment.name}: {group}", log_time=group in experiment.log_time_groups,
-                     wheel_limit=min(r.metrics["wheel_speed_limit_m_s"] for r in ran))
+                     wheel_limit=min(r.metrics["wheel_speed_limit_m_s"] for r in ran), arena=ran[0].arena,
+                     obstacles=ran[0].obstacles)
         section = f"## {group}\n\n" + markdown_table([(r.spec.label, r.metrics) for r in ran])
         refused = [r for r in members if is_not_applicable(r)]
         if refused:

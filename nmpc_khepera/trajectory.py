@@ -15,6 +15,9 @@ COLUMNS = (
 )  # fmt: skip
 #: The camera's measurement and the estimate the controller saw (NaN where there is none), after COLUMNS.
 ESTIMATION_COLUMNS = ("x_meas", "y_meas", "theta_meas", "x_est", "y_est", "theta_est")
+#: The keep-out slack of each step (m, :class:`~nmpc_khepera.command.SolveInfo`), after the timing columns, for
+#: problems with obstacles or an arena.
+SLACK_COLUMN = "slack_m"
 #: Per-sample timing columns, s, after the measurement and estimate columns (docs/design.md §6.4):
 #: frame age when used (capture to use), detector, estimator, feedback and prepare phases, serial
 #: exchanges, and the latency from taking the measurement to the command's last byte written.
@@ -58,6 +61,7 @@ class Trajectory:
     measured: np.ndarray | None = None  # (N+1, 3) camera measurements, NaN where none arrived
     estimated: np.ndarray | None = None  # (N+1, 3) the estimates the controller saw
     timing: dict[str, np.ndarray] | None = None  # TIMING_COLUMNS, each N+1 values (NaN where not measured)
+    slack: np.ndarray | None = None  # the keep-out slack of each step, m (problems with obstacles or an arena)
 
     def __len__(self) -> int:
         return len(self.t)
@@ -83,6 +87,9 @@ class Trajectory:
         if self.timing is not None:
             names += list(TIMING_COLUMNS)
             columns += [self.timing[name] for name in TIMING_COLUMNS]
+        if self.slack is not None:
+            names.append(SLACK_COLUMN)
+            columns.append(self.slack)
         with open(path, "w", newline="") as handle:
             writer = csv.writer(handle)
             writer.writerow(names)
@@ -105,8 +112,10 @@ class Trajectory:
                 data[name] = np.array([[float(row[k]) for k in keys] for row in rows])
         if rows and TIMING_COLUMNS[0] in rows[0]:
             data["timing"] = {name: np.array([float(row[name]) for row in rows]) for name in TIMING_COLUMNS}
+        if rows and SLACK_COLUMN in rows[0]:
+            data["slack"] = np.array([float(row[SLACK_COLUMN]) for row in rows])
         for f in fields(cls):
-            if f.name in ("measured", "estimated", "timing"):
+            if f.name in ("measured", "estimated", "timing", "slack"):
                 continue
             values = [row[f.name] for row in rows]
             if f.name == "status":

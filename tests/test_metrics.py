@@ -226,3 +226,27 @@ def test_outcome_collision_and_diverged_from_the_record():
     held.status[3:] = "diverged"
     assert compute_metrics(held, "p", "c", "ideal", 0.5, reference_kind="point", arena=arena)["outcome"] == "diverged"
     assert {o.value for o in Outcome} == {"reached", "tracking", "diverged", "collision", "not_applicable"}
+
+
+def test_min_clearance_is_the_smallest_body_gap_to_any_obstacle_and_contact_is_a_collision():
+    from nmpc_khepera.metrics import min_clearance
+    from nmpc_khepera.world import Obstacle
+
+    posts = (Obstacle(0.1, 0.0, 0.02), Obstacle(-0.05, 0.05, 0.01))
+    x, y = [0.0, 0.03, 0.05, np.nan, 0.02], [0.0, 0.01, 0.0, np.nan, 0.04]
+    tr = make_trajectory(x, y, [0] * 5, [0] * 5)
+    gaps = [min(np.hypot(a - p.x, b - p.y) - p.radius - BODY_RADIUS_M for p in posts)
+            for a, b in zip(x, y) if np.isfinite(a)]
+    assert min_clearance(tr, posts) == pytest.approx(min(gaps), abs=1e-15)
+    assert min_clearance(tr, posts) == pytest.approx(0.1 - 0.05 - 0.02 - BODY_RADIUS_M, abs=1e-15)  # row 2
+    assert min_clearance(tr, ()) is None
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, obstacles=posts)
+    assert m["min_clearance_m"] == min_clearance(tr, posts) > 0 and m["outcome"] == "tracking"
+    assert compute_metrics(tr, "p", "c", "ideal", 0.5)["min_clearance_m"] is None  # the key is always there
+    at_edge = make_trajectory([0.0, 0.1 - 0.02 - BODY_RADIUS_M], [0.0, 0.0], [0, 0], [0, 0])
+    assert compute_metrics(at_edge, "p", "c", "ideal", 0.5, obstacles=posts)["outcome"] == "collision"
+    assert outcome(at_edge, obstacles=posts) is Outcome.COLLISION
+    short = make_trajectory([0.0, 0.1 - 0.02 - BODY_RADIUS_M - 1e-6], [0.0, 0.0], [0, 0], [0, 0])
+    assert outcome(short, obstacles=posts) is Outcome.TRACKING
+    json = jsonio.dumps(compute_metrics(tr, "p", "c", "ideal", 0.5))
+    assert '"min_clearance_m": null' in json

@@ -91,3 +91,27 @@ def test_a_few_runs_share_one_panel_each_in_its_own_colour_and_style():
     assert len(drawn_lines(ax)) == 8  # seven runs and the reference
     assert len(path_figure(data * 2).axes) == 2  # fourteen: two panels of the other runs
     plt.close("all")
+
+
+def test_path_figures_draw_the_arena_and_each_obstacle_with_its_clearance_under_the_paths():
+    from matplotlib.patches import Circle, Rectangle
+
+    from nmpc_khepera.world import BODY_RADIUS_M, Arena, Obstacle
+
+    data = runs()
+    posts = (Obstacle(0.1, 0.02, 0.02), Obstacle(0.2, -0.03, 0.01))
+    (ax,) = path_figure(data, arena=Arena(-0.1, 0.6, -0.2, 0.2), obstacles=posts).axes
+    circles = [p for p in ax.patches if isinstance(p, Circle)]
+    filled = [c for c in circles if c.get_fill()]
+    dashed = [c for c in circles if not c.get_fill()]
+    assert [(c.center, c.radius) for c in filled] == [((p.x, p.y), p.radius) for p in posts]
+    assert [(c.center, c.radius) for c in dashed] == [((p.x, p.y), p.radius + BODY_RADIUS_M) for p in posts]
+    assert all(c.get_linestyle() == "--" for c in dashed)
+    (box,) = [p for p in ax.patches if isinstance(p, Rectangle) and p.get_label() == "arena walls"]
+    assert (box.get_x(), box.get_y(), box.get_width(), box.get_height()) == (-0.1, -0.2, 0.7, 0.4)
+    assert max(p.get_zorder() for p in ax.patches) < min(line.get_zorder() for line in ax.get_lines())
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels.count("obstacle") == 1 and labels.count("body clearance") == 1 and "arena walls" in labels
+    (plain,) = path_figure(data).axes
+    assert not [p for p in plain.patches if isinstance(p, Circle)]  # no world given: none drawn
+    plt.close("all")

@@ -4,7 +4,10 @@ World frame: the floor is z = 0 with x and y in m; the camera hangs above it
 looking down. The robot is a white disc (Ø 55 mm) whose top plate is 30 mm
 above the floor, on a black floor, carrying either two black dots of
 different sizes (thesis §5: the big one ahead of the centre, the small one
-behind it, so the heading is unique over 0…2π) or an ArUco marker.
+behind it, so the heading is unique over 0…2π) or an ArUco marker. The
+obstacles on the table (``Problem.obstacles``) are grey discs on the floor
+(:data:`OBSTACLE_LEVEL`), under the robot: a dark grey, not white, so that
+no detector takes one for the robot.
 
 Geometry is drawn with sub-pixel precision (``cv2.fillPoly`` with a fixed-point
 shift and anti-aliasing) from points projected by ``cv2.projectPoints``, so the
@@ -24,12 +27,17 @@ import cv2
 import numpy as np
 
 from ..model import BODY_DIAMETER_M
+from ..world import Obstacle
 
 if TYPE_CHECKING:
     from ..problem import Problem
 
 #: Height of the Khepera's top plate above the floor, m.
 PLATE_HEIGHT_M = 0.030
+#: Grey level of an obstacle: a dark grey, 4 noise σ above the floor and far below the white plate. A brighter
+#: grey (≥ 60) filling a large part of the frame pulls the detectors' per-frame Otsu threshold below itself: the
+#: post then counts as white (a 5 cm post at 90, a 2 cm one at 120 already).
+OBSTACLE_LEVEL = 40
 _SHIFT = 4  # fixed-point bits for sub-pixel drawing
 _CIRCLE_POINTS = 96
 
@@ -198,6 +206,10 @@ class SyntheticCamera:
     floor_level : int
         Grey level of the floor.
     seed : int
+    obstacles : tuple of Obstacle
+        Drawn as discs of ``obstacle_level`` on the floor (z = 0, their footprint), under the robot.
+    obstacle_level : int
+        Grey level of the obstacles.
     """
 
     model: CameraModel = field(default_factory=CameraModel)
@@ -207,6 +219,8 @@ class SyntheticCamera:
     vignetting: float = 0.25
     floor_level: int = 20
     seed: int = 0
+    obstacles: tuple[Obstacle, ...] = ()
+    obstacle_level: int = OBSTACLE_LEVEL
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -215,15 +229,22 @@ class SyntheticCamera:
         r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
         # Brighter in one corner and darker towards the edges: light from one side plus vignetting.
         self._light = ((1.0 - self.vignetting * r2 / 2) * (1.0 + 0.08 * (xx / w - 0.5))).astype(np.float32)
-        self._floor = self._blur(self._light * np.float32(self.floor_level))
+        angles = np.linspace(0, 2 * np.pi, _CIRCLE_POINTS, endpoint=False)
+        self._circle = (np.cos(angles), np.sin(angles))
+        # The ground as drawn, before light and blur: the floor and the obstacles on it (they do not move).
+        self.obstacles = tuple(self.obstacles)
+        self._ground = np.full((h, w), np.float32(self.floor_level), dtype=np.float32)
+        if self.obstacles:
+            outlines = self._polygons([(o.x, o.y) for o in self.obstacles], [o.radius for o in self.obstacles], 0.0)
+            for outline in outlines:
+                self._fill(self._ground, outline, self.obstacle_level)
+        self._floor = self._blur(self._light * self._ground)
         # Two frames' worth of noise, so that any offset below one frame gives a whole window.
         size = w * h * (2 if self.noise_sigma > 0 else 1)
         self._noise = self._rng.normal(0.0, self.noise_sigma, size).astype(np.float32)
         # The blur's reach: pixels this far outside a shape still change; the box carries this margin twice
         # so that the pixels it writes back are blurred exactly as in a full frame.
         self._reach = int(math.ceil(4 * self.blur_sigma)) + 1 if self.blur_sigma > 0 else 0
-        angles = np.linspace(0, 2 * np.pi, _CIRCLE_POINTS, endpoint=False)
-        self._circle = (np.cos(angles), np.sin(angles))
 
     def _blur(self, image: np.ndarray) -> np.ndarray:
         return cv2.GaussianBlur(image, (0, 0), self.blur_sigma) if self.blur_sigma > 0 else image
@@ -284,7 +305,7 @@ class SyntheticCamera:
         x1, y1 = (min(int(v), n) for v, n in zip(np.ceil(pixels.max(axis=0)) + pad + 1, (w, h)))
         if x0 >= x1 or y0 >= y1:
             return frame  # the robot is out of view
-        canvas = np.full((y1 - y0, x1 - x0), np.float32(self.floor_level), dtype=np.float32)
+        canvas = self._ground[y0:y1, x0:x1].copy()
         origin = np.array([x0, y0], dtype=float)
         for points, level in shapes:
             self._fill(canvas, points - origin, level)

@@ -16,10 +16,11 @@ position control's period, for as long as the wheels move.
 Commands the robot refuses (unknown, wrong fields, a speed beyond ±127, an
 LED that does not exist) get the error line :data:`ERROR_REPLY`, as the
 K-Team firmware answers. ``O`` reads a constant ambient level with seeded
-noise. The walls of the twin's arena (``twin.arena``, none by default) are a
-physical contact (:func:`nmpc_khepera.world.contact`, after every physics
+noise. The walls of the twin's arena (``twin.arena``, none by default) and its
+obstacles (``twin.obstacles``) are a physical contact
+(:meth:`~nmpc_khepera.plant.khepera.KheperaTwin.held`, after every physics
 step) and ``N`` reads them through the IR model of
-:func:`nmpc_khepera.world.proximity`; without an arena it reads "nothing near".
+:func:`nmpc_khepera.world.proximity`; with none in range it reads "nothing near".
 
 Wire time (``baudrate``; None models none). A pty delivers bytes at once, so
 the emulator models the serial line at the configured rate, 8N2, 11 bits per
@@ -61,7 +62,6 @@ from ..errors import ProblemError
 from ..fastcall import FastFunction
 from ..model import ENCODER_PULSE_M, SPEED_UNIT_M_S, DynamicModel
 from ..plant.khepera import KheperaTwin
-from ..world import contact, proximity
 from .protocol import MAX_SPEED_UNITS, Letter, ProtocolError, decode_command, encode_refusal, encode_reply, wire_time_s
 
 log = logging.getLogger(__name__)
@@ -216,7 +216,7 @@ class KheperaEmulator:
 
     @property
     def touching(self) -> bool:
-        """Whether the body was at a wall of ``twin.arena`` after the last physics step (``twin.touching``)."""
+        """Whether the body was at a wall or an obstacle after the last physics step (``twin.touching``)."""
         return self.twin.touching
 
     @property
@@ -244,18 +244,16 @@ class KheperaEmulator:
     def _hold(self, duration: float) -> None:
         """Hold the commanded wheel speeds for ``duration`` s in at most :data:`MAX_GAP_STEPS` exact steps.
 
-        The arena's walls act after every step (:func:`~nmpc_khepera.world.contact`): the body stays inside,
-        its wheels keep their speeds and slip, the encoders keep counting.
+        The walls and obstacles act after every step (``twin.held``): the body stays inside the walls and
+        outside the obstacles, its wheels keep their speeds and slip, the encoders keep counting.
         """
         twin = self.twin
         steps = min(max(math.ceil(duration / twin.settings.substep_s - 1e-9), 1), MAX_GAP_STEPS)
         h, units = duration / steps, np.array(twin.commanded, dtype=float)
         z = np.concatenate([twin.state, twin.wheels])
-        arena = twin.arena
         for _ in range(steps):
             z, travel = self._step(z, units, h)
-            if arena is not None:
-                z, twin.touching = contact(arena, z)
+            z = twin.held(z)
             twin.encoders += travel / ENCODER_PULSE_M
         twin.state, twin.wheels = z[:3].copy(), z[3:].copy()
         twin.time += duration
@@ -320,7 +318,7 @@ class KheperaEmulator:
                 return encode_reply(letter, *self._motor_status())
             if letter is Letter.AMBIENT:
                 return encode_reply(letter, *self._ambient(AMBIENT_LEVEL, AMBIENT_SIGMA))
-            return encode_reply(letter, *proximity(twin.arena, twin.state, self._sensor_rng))  # walls, or nothing near
+            return encode_reply(letter, *twin.proximity(self._sensor_rng))  # walls and obstacles, or nothing near
 
     def _wire_s(self, line: bytes) -> float:
         """How long ``line`` takes on the modelled wire, s (0 without a baud rate)."""

@@ -39,6 +39,7 @@ import sys
 import threading
 import time
 import types
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -48,7 +49,7 @@ from ..estimation.camera import CameraModel, SyntheticCamera
 from ..estimation.frames import Frame, PassiveFrames, SyntheticFrames
 from ..plant.khepera import KheperaTwin
 from ..problem import TwinSettings, WheelPiSettings
-from ..world import Arena
+from ..world import Arena, Obstacle
 from .emulator import BAUDRATES, Faults, KheperaEmulator, Received
 from .link import LinkError
 
@@ -94,6 +95,8 @@ class EmulatorProcess:
         into shared memory (:meth:`frames`): the host's GIL and core are left to the loop.
     fps : float
         The camera's frame rate, frames/s.
+    obstacles : sequence of Obstacle
+        The obstacles on the table (a physical contact, what ``N`` sees, and drawn by the camera).
 
     Attributes
     ----------
@@ -106,7 +109,7 @@ class EmulatorProcess:
     def __init__(self, twin_settings: TwinSettings, axle_length: float, x0, seed: int = 0,
                  faults: Faults | None = None, baudrate: int | None = 115200, arena: Arena | None = None,
                  wheel_pi: WheelPiSettings | None = None, camera: CameraModel | None = None,
-                 fps: float = 100.0) -> None:
+                 fps: float = 100.0, obstacles: Sequence[Obstacle] = ()) -> None:
         if baudrate is not None and baudrate not in BAUDRATES:
             raise ProblemError(f"baudrate: must be one of {', '.join(map(str, BAUDRATES))} or None, got {baudrate!r}")
         pose = tuple(float(v) for v in np.asarray(x0, dtype=float).reshape(-1))
@@ -120,7 +123,7 @@ class EmulatorProcess:
         self._context = context
         self._frames = _FrameBuffers(context, camera.width, camera.height) if camera is not None else None
         self._spec = (twin_settings, float(axle_length), pose, int(seed), faults or Faults(), baudrate, arena,
-                      wheel_pi, camera, float(fps), self._frames)
+                      wheel_pi, camera, float(fps), self._frames, tuple(obstacles))
         self._shared = context.Array("d", _SLOTS)  # with its own lock
         self._values = self._shared.get_obj()
         self._values[_POSE] = list(pose)
@@ -229,7 +232,7 @@ class EmulatorProcess:
         return SharedFrames(self._frames, self._spec[9])
 
     def touching(self) -> bool:
-        """Whether the body was at a wall of the arena when the pose was last published."""
+        """Whether the body was at a wall or an obstacle when the pose was last published."""
         return bool(self._snapshot()[_TOUCHING])
 
     def published_at(self) -> float:
@@ -301,13 +304,14 @@ def _without_main_module():
 def _child_main(conn: multiprocessing.connection.Connection, shared, parent_pid: int, spec: tuple) -> None:
     """The child: serve the emulator, publish its pose, answer the host's requests until told, or orphaned."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the host owns Ctrl-C and closes us
-    twin_settings, axle_length, x0, seed, faults, baudrate, arena, wheel_pi, camera, fps, buffers = spec
+    twin_settings, axle_length, x0, seed, faults, baudrate, arena, wheel_pi, camera, fps, buffers, obstacles = spec
     try:
-        twin = KheperaTwin(twin_settings, axle_length, seed, wheel_pi, arena=arena)
+        twin = KheperaTwin(twin_settings, axle_length, seed, wheel_pi, arena=arena, obstacles=obstacles)
         twin.reset(x0)
         emulator = KheperaEmulator(twin, faults, seed, baudrate=baudrate).start()
         renderer = None if camera is None else \
-            _RenderingToShared(emulator.true_pose, SyntheticCamera(model=camera, seed=seed), fps, buffers).start()
+            _RenderingToShared(emulator.true_pose, SyntheticCamera(model=camera, seed=seed, obstacles=obstacles), fps,
+                               buffers).start()
     except Exception as exc:  # reported to the host as one line
         conn.send(("error", " ".join(f"{type(exc).__name__}: {exc}".split())))
         return

@@ -16,7 +16,7 @@ def make_plant(problem: Problem, seed: int | None = None):
     factories = {
         PlantKind.IDEAL: lambda: IdealPlant(problem.model.axle_length, problem.mismatch, problem.ideal),
         PlantKind.KHEPERA: lambda: KheperaTwin(problem.twin, problem.model.axle_length, seed, problem.wheel_pi,
-                                               problem.arena),
+                                               problem.arena, problem.obstacles),
     }
     return factories[problem.plant]()
 

@@ -8,6 +8,9 @@
   break-away threshold), ``twin.motors``.
 * Encoder counts, 0.08 mm of wheel travel per pulse, read with optional noise.
 * A camera noise model: Gaussian noise on (x, y, θ), latency and dropped frames.
+* The world: the arena's walls and the obstacles are a physical contact after
+  every physics substep (:func:`nmpc_khepera.world.contact`), and what the IR
+  proximity sensors see (:func:`nmpc_khepera.world.proximity`).
 
 ``apply`` reports as the applied wheel speeds the integer commands the robot
 received, averaged over the sample and converted to m/s (127 units at most,
@@ -23,6 +26,7 @@ draws from one seeded generator.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -32,7 +36,7 @@ from ..fastcall import FastFunction
 from ..hardware.actuation import Actuation
 from ..model import AXLE_LENGTH_M, ENCODER_PULSE_M, DynamicModel, UnicycleModel, wrap_angle
 from ..problem import TwinSettings, WheelPiSettings
-from ..world import Arena, contact, proximity
+from ..world import Arena, Obstacle, contact, proximity
 from .base import Applied
 
 
@@ -42,11 +46,14 @@ class KheperaTwin:
     measures: ClassVar[bool] = True
 
     def __init__(self, settings: TwinSettings | None = None, axle_length: float = AXLE_LENGTH_M,
-                 seed: int | None = 0, wheel_pi: WheelPiSettings | None = None, arena: Arena | None = None) -> None:
+                 seed: int | None = 0, wheel_pi: WheelPiSettings | None = None, arena: Arena | None = None,
+                 obstacles: Sequence[Obstacle] = ()) -> None:
         self.settings = settings or TwinSettings()
         #: The walls (``Problem.arena``), None for an open table.
         self.arena = arena
-        #: Whether the last physics substep ended with the body at a wall (always False without an arena).
+        #: The obstacles on the table (``Problem.obstacles``).
+        self.obstacles = tuple(obstacles)
+        #: Whether the last physics substep ended with the body at a wall or an obstacle.
         self.touching = False
         # The host's actuation (the PI loops are its inner loop), simulated here with the sample it runs in.
         command_time = self.settings.command_time_s if self.settings.dithering else None
@@ -83,13 +90,12 @@ class KheperaTwin:
     def run_units(self, left: int, right: int, duration: float) -> None:
         """Hold integer wheel commands for ``duration`` seconds (what the serial link does).
 
-        With an arena, each substep ends with :func:`nmpc_khepera.world.contact`:
-        a body at a wall is held there while its wheels keep their speeds (they
-        slip: the encoders keep counting) and the heading still turns;
-        ``touching`` tells whether the last substep ended at a wall.
+        Each substep ends with :meth:`held` (the walls and obstacles): a body at
+        a wall or an obstacle is held there while its wheels keep their speeds
+        (they slip: the encoders keep counting) and the heading still turns;
+        ``touching`` tells whether the last substep ended at one.
         """
         s = self.settings
-        arena = self.arena
         self.commanded = (int(left), int(right))
         steps = max(int(math.ceil(duration / s.substep_s - 1e-9)), 1)
         h = duration / steps
@@ -97,9 +103,7 @@ class KheperaTwin:
         units = (float(left), float(right))
         for _ in range(steps):
             z, travel = self._step(z, units, h)
-            if arena is not None:
-                z = np.array(z, dtype=float)
-                z[:3], self.touching = contact(arena, z[:3])
+            z = self.held(z)
             self.state, self.wheels = z[:3].copy(), z[3:].copy()
             self.encoders += travel / ENCODER_PULSE_M
             self.time += h
@@ -108,6 +112,16 @@ class KheperaTwin:
         horizon = self.time - s.camera_latency_s - 1.0
         while len(self._history) > 2 and self._history[1][0] < horizon:
             self._history.pop(0)
+
+    def held(self, z: np.ndarray) -> np.ndarray:
+        """The physics state ``z`` (pose, then wheel speeds) with the pose held by the walls and obstacles.
+
+        :func:`nmpc_khepera.world.contact` with ``arena`` and ``obstacles``; sets ``touching``. The
+        wheel speeds are left as they are (the wheels slip). ``z`` itself is not changed.
+        """
+        z = np.array(z, dtype=float)
+        z[:3], self.touching = contact(self.arena, z[:3], obstacles=self.obstacles)
+        return z
 
     def read_encoders(self) -> tuple[int, int]:
         """The encoder counts as the robot reports them: whole pulses, plus ``twin.encoder_sigma_pulses`` of noise."""
@@ -119,9 +133,9 @@ class KheperaTwin:
     def proximity(self, rng: np.random.Generator | None = None) -> tuple[int, ...]:
         """The 8 IR proximity readings (``N``, 0 – 1023) at the true pose: :func:`nmpc_khepera.world.proximity`.
 
-        ``rng`` draws the readings' noise (none without it); "nothing near" everywhere without an arena.
+        The walls and the obstacles; ``rng`` draws the readings' noise (none without it).
         """
-        return proximity(self.arena, self.state, rng)
+        return proximity(self.arena, self.state, rng, obstacles=self.obstacles)
 
     def true_pose(self) -> np.ndarray:
         """The pose now."""

@@ -19,7 +19,10 @@ included. Rows:
 * ``lmpc-thetaref`` (the closed form), ``lmpc-qp (Python)`` and
   ``lmpc-qp (C)`` (OSQP's generated code): the linear MPC at the same Np;
 * ``ekf reference (numpy)`` and ``ekf generated``: one predict + update of the pose
-  EKF (:func:`nmpc_khepera.estimation.kalman.time_steps`).
+  EKF (:func:`nmpc_khepera.estimation.kalman.time_steps`);
+* at Np = :data:`OBSTACLE_NP` only, keep-out rows (docs/design.md §3.10): the Riccati
+  RTI and ``lmpc-qp`` with two posts far from the path (``2 far posts``: rows
+  present, never active) and with a post on it (``post active``).
 
 ``÷ C main`` is the step's ratio to the C main of the same controller. The
 condensed RTI is not run above Np = 50 (its work and code grow with Np³), nor
@@ -49,6 +52,13 @@ from .problem import Problem, load_problem
 LARGEST_DENSE_NP = 50
 #: Settings that make the first steps hit the wheel bound: a start off the reference, slow wheels.
 BOUND_ACTIVE = {"x0": (0.0, -0.05, 0.5), "limits.wheel_speed": 0.08}
+#: The horizon at which the keep-out rows are timed.
+OBSTACLE_NP = 20
+#: Two posts the sine never comes near, and one on its path (at its peak, t = 2.5 s, 5 mm off it).
+FAR_POSTS = {"obstacles": ((0.5, -0.4, 0.02), (-0.3, 0.3, 0.03))}
+POST_ON_PATH = {"obstacles": ((0.125, 0.0846, 0.02),)}
+#: (label suffix, settings) of the keep-out rows.
+OBSTACLE_CASES = ((", 2 far posts", FAR_POSTS), (", post active", POST_ON_PATH))
 
 
 @dataclass(frozen=True)
@@ -106,12 +116,23 @@ def _c_main_row(Np: int, label: str, report: dict[str, Any], rms_mm: float | Non
                     report["feedback_median_s"] * 1e6, report["prepare_median_s"] * 1e6, rms_mm=rms_mm)
 
 
-def _runs(Np: int, compiled: bool) -> list[tuple[str, str, dict[str, Any]]]:
-    """(label, controller, controller params) of the closed-loop rows at horizon Np."""
+_Run = tuple[str, str, dict[str, Any], dict[str, Any]]
+
+
+def _runs(Np: int, compiled: bool) -> list[_Run]:
+    """(label, controller, controller params, problem settings) of the closed-loop rows at horizon Np."""
     return [run for run in _all_runs(Np) if compiled or not run[2].get("compiled")]
 
 
-def _all_runs(Np: int) -> list[tuple[str, str, dict[str, Any]]]:
+def _all_runs(Np: int) -> list[_Run]:
+    return [(label, name, params, {}) for label, name, params in _plain_runs(Np)] + [
+        (f"{label}{suffix}", name, params, extra)
+        for suffix, extra in (OBSTACLE_CASES if Np == OBSTACLE_NP else ())
+        for label, name, params in (("rti riccati (C lib)", "nmpc-rti", {"compiled": True}),
+                                    ("lmpc-qp (C)", "lmpc-qp", {"compiled": True}))]
+
+
+def _plain_runs(Np: int) -> list[tuple[str, str, dict[str, Any]]]:
     dense = Np <= LARGEST_DENSE_NP
     runs: list[tuple[str, str, dict[str, Any]]] = [("ipopt", "nmpc", {}), ("fatrop", "nmpc", {"solver": "fatrop"})]
     if dense:
@@ -138,10 +159,10 @@ def run_bench(horizons: Sequence[int] = (10, 20, 50, 100), steps: int = 300, war
     for Np in horizons:
         settings = {"horizon.Np": Np, "horizon.Nc": Np - 1, "steps": steps}
         measured: dict[str, _Measured] = {}
-        for label, name, params in _runs(Np, compiled):
+        for label, name, params, extra in _runs(Np, compiled):
             started = time.perf_counter()
             # Each controller family's own horizon and weights, then the bench's horizon.
-            problem = configure(load_problem("sine"), name, settings)
+            problem = configure(load_problem("sine"), name, {**settings, **extra})
             measured[label] = _closed_loop(problem, name, params, warmup)
             progress(f"Np={Np} {label}: {time.perf_counter() - started:.1f} s (including any code generation)")
         c_mains: dict[str, BenchRow] = {}
@@ -151,14 +172,18 @@ def run_bench(horizons: Sequence[int] = (10, 20, 50, 100), steps: int = 300, war
                                          ("dyn rti riccati", "nmpc-dyn", {})]:
                 if "condensed" in prefix and Np > LARGEST_DENSE_NP:
                     continue
-                for suffix, extra in (("", {}), (", bound active", BOUND_ACTIVE)):
+                cases: tuple[tuple[str, dict[str, Any]], ...] = (("", {}), (", bound active", BOUND_ACTIVE))
+                if prefix == "rti riccati" and Np == OBSTACLE_NP:
+                    cases += OBSTACLE_CASES
+                for suffix, extra in cases:
                     if extra and "dyn" in prefix:
                         continue
                     problem = configure(load_problem("sine"), name, {**settings, **extra, "steps": max(steps, 1000)})
                     label = f"{prefix} (C main{suffix})"
                     report = _c_main(problem, name, params)
-                    lib = measured.get(f"{prefix} (C lib)")
-                    c_mains[label] = _c_main_row(Np, label, report, lib.rms_mm if lib and not extra else None)
+                    lib = measured.get(f"{prefix} (C lib){suffix}")
+                    c_mains[label] = _c_main_row(Np, label, report, lib.rms_mm if lib and extra is not BOUND_ACTIVE
+                                                 else None)
                     progress(f"Np={Np} {label}: done ({report['bounded_qp_steps']} bounded QP steps)")
         ipopt = float(np.median(measured["ipopt"].step))
         for label, m in measured.items():

@@ -44,8 +44,10 @@ from .problem import Problem
 GENERATOR_VERSION = 2
 #: Problem fields the generated solvers never read: labels, the run's start, length and reference (it enters
 #: as a parameter), the plant and its settings, and the raw controller dict (it enters parsed, as params).
+#: The obstacles and the arena's walls enter as parameters too: the code depends only on how many obstacle
+#: slots there are and whether there are walls, which the controller puts in its Export's ``kind``.
 RUN_ONLY_FIELDS = frozenset({"name", "description", "reference", "x0", "steps", "u0", "plant", "mismatch", "ideal",
-                             "twin", "wheel_pi", "controller", "tuning"})
+                             "twin", "wheel_pi", "controller", "tuning", "obstacles", "arena"})
 
 
 class CodegenError(NmpcKheperaError):

@@ -107,24 +107,29 @@ def solve(solver: ca.Function, arguments: dict,
     stats : dict
         ``solver.stats()``.
     """
-    try:
-        result = {name: np.asarray(value).ravel() for name, value in solver(**arguments).items()}
-        stats = solver.stats()
-    except Exception as exc:
-        raise_if_interrupt(exc, solver.name())
-        raise
-    raise_if_interrupted(stats, solver.name(), interrupted)
+    with signals_seen() as signalled:
+        try:
+            result = {name: np.asarray(value).ravel() for name, value in solver(**arguments).items()}
+            stats = solver.stats()
+        except Exception as exc:
+            raise_if_interrupt(exc, solver.name())
+            raise
+    raise_if_interrupted(stats, solver.name(), interrupted, signalled)
     return result, stats
 
 
-def raise_if_interrupted(stats: dict, where: str, interrupted: Callable[[], bool] | None = None) -> None:
+def raise_if_interrupted(stats: dict, where: str, interrupted: Callable[[], bool] | None = None,
+                         signalled: Callable[[], bool] | None = None) -> None:
     """Raise KeyboardInterrupt if a solver's ``stats`` (or its inner QP's flag) tell of an interrupt.
 
-    IPOPT reports an exception that escaped into it as a status (:data:`INTERRUPTED_STATUSES`),
-    fatrop as :data:`FATROP_EXCEPTION_FLAG`; OSQP inside sqpmethod sets ``interrupted``.
+    IPOPT reports an exception that escaped into it as a status (:data:`INTERRUPTED_STATUSES`);
+    OSQP inside sqpmethod sets ``interrupted``. fatrop's :data:`FATROP_EXCEPTION_FLAG` also ends
+    solves that no signal stopped (its line search failing on a hard problem), so it counts only with
+    a signal seen during the solve (``signalled``, :func:`signals_seen`).
     """
     status = stats.get("return_status")
-    if status in INTERRUPTED_STATUSES or stats.get("fatrop", {}).get("return_flag") == FATROP_EXCEPTION_FLAG:
+    fatrop_raised = stats.get("fatrop", {}).get("return_flag") == FATROP_EXCEPTION_FLAG
+    if status in INTERRUPTED_STATUSES or (fatrop_raised and (signalled is None or signalled())):
         raise KeyboardInterrupt(f"{where}: interrupted ({status})")
     if interrupted is not None and interrupted():
         raise KeyboardInterrupt(f"{where}: interrupted (in its QP solver)")
@@ -139,14 +144,25 @@ def interrupt_checkpoints() -> Iterator[Callable[[], None]]:
     while it assembles CasADi expressions would carry on: the checkpoint between its phases ends it.
     Signals left to the system's default action (or ignored) are not touched.
     """
+    with signals_seen() as signalled:
+
+        def checkpoint() -> None:
+            if signalled():
+                raise KeyboardInterrupt
+
+        yield checkpoint
+
+
+@contextlib.contextmanager
+def signals_seen() -> Iterator[Callable[[], bool]]:
+    """A ``signalled()`` that tells whether SIGINT or SIGTERM arrived since entering (their handlers still run)."""
     caught: list[int] = []
 
-    def checkpoint() -> None:
-        if caught:
-            raise KeyboardInterrupt
+    def signalled() -> bool:
+        return bool(caught)
 
     if threading.current_thread() is not threading.main_thread():  # only the main thread receives signals
-        yield checkpoint
+        yield signalled
         return
     previous = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
     chained = {number: handler for number, handler in previous.items() if callable(handler)}
@@ -158,7 +174,7 @@ def interrupt_checkpoints() -> Iterator[Callable[[], None]]:
     for number in chained:
         signal.signal(number, record)
     try:
-        yield checkpoint
+        yield signalled
     finally:
         for number, handler in chained.items():
             signal.signal(number, handler)

@@ -421,7 +421,7 @@ class DynamicModel:
         return ca.Function("dynamic_truth_step", [z, u, h], [ca.vertcat(pose, wheels), travel],
                            ["z", "u", "h"], ["z_next", "travel"])
 
-    def smooth_step(self, z: ca.SX, u: ca.SX, h: float, substeps: int = 1) -> ca.SX:
+    def smooth_step(self, z: ca.SX, u: ca.SX, h: float | ca.SX, substeps: int = 1) -> ca.SX:
         """The smooth model over ``h`` s for the OCP, in ``substeps`` exponential-integrator steps.
 
         Each substep solves the lag exactly with the smooth friction k·s·d·tanh(V/ε)
@@ -435,7 +435,7 @@ class DynamicModel:
             travel = []
             for i, motor in enumerate((self.motors.left, self.motors.right)):
                 target = smooth_drive(motor, wheels[i], u[i])
-                decay = np.exp(-step / motor.time_constant_s)
+                decay = ca.exp(-step / motor.time_constant_s)  # step is symbolic within a stage (keep-out instants)
                 travel.append(target * step + (wheels[i] - target) * motor.time_constant_s * (1 - decay))
                 wheels[i] = target + (wheels[i] - target) * decay
             v = (travel[0] + travel[1]) / (2 * step)

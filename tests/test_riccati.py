@@ -70,8 +70,8 @@ def test_structured_and_condensed_give_the_same_free_and_bounded_steps(Np, Nc, k
     w_c, violated_c = condensed[1](data_c, w_bar, x_hat)
     np.testing.assert_allclose(np.asarray(w_s), np.asarray(w_c), atol=1e-10)
     assert bool(violated_s) == bool(violated_c)
-    qp_s, ok_s = structured[2](data_s, w_bar, x_hat)
-    qp_c, ok_c = condensed[2](data_c, w_bar, x_hat)
+    qp_s, ok_s, _ = structured[2](data_s, w_bar, x_hat)
+    qp_c, ok_c, _ = condensed[2](data_c, w_bar, x_hat)
     assert bool(ok_s) and bool(ok_c)
     np.testing.assert_allclose(np.asarray(qp_s), np.asarray(qp_c), atol=1e-8)
 
@@ -88,7 +88,7 @@ def test_the_bounded_step_holds_the_bounds_where_the_free_step_breaks_them():
 
     free, violated = feedback(data, w_bar, x_hat)
     assert bool(violated) and np.abs(wheels(free)).max() > ocp.wheel_limit
-    bounded, ok = feedback_qp(data, w_bar, x_hat)
+    bounded, ok, slack = feedback_qp(data, w_bar, x_hat)
     assert bool(ok)
     assert np.abs(wheels(bounded)).max() <= ocp.wheel_limit * (1 + 1e-9)
     assert np.isclose(np.abs(wheels(bounded)).max(), ocp.wheel_limit)  # a bound is active, exactly

@@ -8,7 +8,9 @@ Names are resolved here, at the edge; inside, settings are typed.
 
 An entry also declares the problems it refuses (``refuses``): the θ_ref
 variants of the linear MPC and the trajectory trackers refuse a point
-target. :func:`checked_controller`, the one check before a run, raises
+target, and the controllers that hold no constraints (the closed-form linear
+MPCs, EBCUF, the baselines) refuse a problem with obstacles.
+:func:`checked_controller`, the one check before a run, raises
 :class:`NotApplicableError` for them; a sweep writes such a pair as a
 ``not_applicable`` row instead of running it.
 """
@@ -75,6 +77,36 @@ def tracks_trajectories(problem: Problem, controller: Controller) -> str | None:
         return None
     return (f"{controller.name}: a trajectory tracker does not stabilise a point target (reference.kind=point); "
             "use lmpc-thetameas, nmpc-rti or ebcuf-c")
+
+
+#: The controllers that keep the body clear of obstacles (soft keep-out constraints); the others refuse them.
+CONSTRAINED = ("nmpc", "nmpc-rti", "nmpc-dyn", "lmpc-qp")
+
+
+def holds_no_constraints(problem: Problem, controller: Controller) -> str | None:
+    """A controller without constraints refuses obstacles: nothing in its law keeps the body clear of them.
+
+    An arena alone is no reason: its walls are a physical contact, which no controller was asked to avoid.
+    """
+    if not problem.obstacles:
+        return None
+    return (f"{controller.name}: holds no constraints, so it cannot keep clear of obstacles (the problem has "
+            f"{len(problem.obstacles)}); use one of {', '.join(CONSTRAINED)} (soft keep-out constraints), "
+            "or obstacles=none")
+
+
+def refusing(*reasons: Refusal) -> Refusal:
+    """The refusal that gives the first reason of ``reasons`` (None if none refuses)."""
+
+    def refuses(problem: Problem, controller: Controller) -> str | None:
+        return next((r for r in (check(problem, controller) for check in reasons) if r is not None), None)
+
+    return refuses
+
+
+#: The refusals of a closed-form linear MPC with θ from the reference, and of a trajectory tracker.
+THETA_REF_UNCONSTRAINED = refusing(needs_theta_ref, holds_no_constraints)
+TRACKER_UNCONSTRAINED = refusing(tracks_trajectories, holds_no_constraints)
 
 
 @dataclass(frozen=True)
@@ -160,16 +192,16 @@ def nmpc_adapt(problem: Problem, changes: Changes) -> Problem:
 #: Registry of controllers by CLI name.
 CONTROLLERS: dict[str, ControllerSpec] = {
     "lmpc-thetaref": ControllerSpec(LinearMpc, "thesis linear MPC, closed form, F from θ_ref (§3.5)",
-                                    refuses=needs_theta_ref),
+                                    refuses=THETA_REF_UNCONSTRAINED),
     "lmpc-thetameas": ControllerSpec(
         LinearMpc, "thesis §8: F from the measured θ, on-line linear trajectory to the target",
-        {"heading": HeadingSource.MEASURED, "generator": True},
+        {"heading": HeadingSource.MEASURED, "generator": True}, refuses=holds_no_constraints,
     ),
     "lmpc-du": ControllerSpec(LinearMpc, "Δu form (App. B.2/B.5/C.2); correction=model_error gives B.3",
-                              {"form": InputForm.INCREMENT}, refuses=needs_theta_ref),
+                              {"form": InputForm.INCREMENT}, refuses=THETA_REF_UNCONSTRAINED),
     "lmpc-offset-free": ControllerSpec(
         LinearMpc, "Δu form with an input-disturbance estimate: offset-free under model mismatch",
-        {"form": InputForm.INCREMENT, "correction": Correction.DISTURBANCE}, refuses=needs_theta_ref,
+        {"form": InputForm.INCREMENT, "correction": Correction.DISTURBANCE}, refuses=THETA_REF_UNCONSTRAINED,
     ),
     "lmpc-qp": ControllerSpec(QpLinearMpc, "linear MPC as an OSQP QP over the inputs with wheel-speed (and Δu) bounds",
                               refuses=needs_theta_ref),
@@ -181,15 +213,18 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "nmpc-dyn": ControllerSpec(RealTimeIteration, "RTI on the dynamic model: wheel lags, dry friction, motor commands "
                                "(model.motors)", {"model": ModelKind.DYNAMIC}, adapt=nmpc_adapt, fixed=("model",)),
     "ebcuf-a": ControllerSpec(Ebcuf, "EBCUF case A: v and ω from flatness, x and y measured (§4.4.1)",
-                              {"case": EbcufCase.A}),
-    "ebcuf-b": ControllerSpec(Ebcuf, "EBCUF case B: v from flatness, ω = Kp·(θ̂ − θ) (§4.4.2)", {"case": EbcufCase.B}),
-    "ebcuf-c": ControllerSpec(Ebcuf, "EBCUF case C: flat ω plus Kp·(θ̂ − θ) (§4.4.3, eq. 69)", {"case": EbcufCase.C}),
-    "ebcuf-d": ControllerSpec(Ebcuf, "EBCUF case D: reduced-order observer of ẋ, ẏ (§4.4.4)", {"case": EbcufCase.D}),
+                              {"case": EbcufCase.A}, refuses=holds_no_constraints),
+    "ebcuf-b": ControllerSpec(Ebcuf, "EBCUF case B: v from flatness, ω = Kp·(θ̂ − θ) (§4.4.2)", {"case": EbcufCase.B},
+                              refuses=holds_no_constraints),
+    "ebcuf-c": ControllerSpec(Ebcuf, "EBCUF case C: flat ω plus Kp·(θ̂ − θ) (§4.4.3, eq. 69)", {"case": EbcufCase.C},
+                              refuses=holds_no_constraints),
+    "ebcuf-d": ControllerSpec(Ebcuf, "EBCUF case D: reduced-order observer of ẋ, ẏ (§4.4.4)", {"case": EbcufCase.D},
+                              refuses=holds_no_constraints),
     "ebcuf-track": ControllerSpec(Ebcuf, "flatness-based tracking: reference feedforward plus EBCUF feedback",
-                                  {"case": EbcufCase.TRACK}),
-    "kanayama": ControllerSpec(Kanayama, "Kanayama's tracking law (baseline)", refuses=tracks_trajectories),
+                                  {"case": EbcufCase.TRACK}, refuses=holds_no_constraints),
+    "kanayama": ControllerSpec(Kanayama, "Kanayama's tracking law (baseline)", refuses=TRACKER_UNCONSTRAINED),
     "dfl": ControllerSpec(DynamicFeedbackLinearisation, "dynamic feedback linearisation (baseline)",
-                          refuses=tracks_trajectories),
+                          refuses=TRACKER_UNCONSTRAINED),
 }  # fmt: skip
 
 
@@ -238,6 +273,7 @@ def checked_controller(problem: Problem, name: str) -> Controller:
     reason = lookup(name).refuses(problem, controller)
     if reason is not None:
         raise NotApplicableError(reason)
+    controller.check(problem)
     return controller
 
 

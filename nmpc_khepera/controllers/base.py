@@ -108,6 +108,12 @@ class Controller(abc.ABC):
     def reset(self, problem: Problem) -> None:
         """Prepare for a run of ``problem`` (build matrices, clear memory)."""
 
+    def check(self, problem: Problem) -> None:
+        """Raise :class:`~nmpc_khepera.errors.ProblemError` for a problem these settings cannot run.
+
+        Called before anything is built (:func:`nmpc_khepera.controllers.checked_controller`); no check by default.
+        """
+
     def step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
         """:meth:`feedback`, then :meth:`prepare` for the next sample, ``t + problem.dt``."""
         command = self.feedback(t, x_hat, reference)

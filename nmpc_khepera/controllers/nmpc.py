@@ -12,7 +12,7 @@ sample with a CasADi NLP solver (``controller.solver``):
   gap X_{j+1} − F(X_j, U_j) before the stage's wheel rows). It needs that
   structure: no move blocking (``horizon.Nc = horizon.Np − 1``), and it
   cannot be compiled. Its tolerance is 1e-8 (at 1e-10 it stalls on the dual
-  infeasibility, about 3e-7).
+  infeasibility, about 3e-7), and 1e-6 with keep-out rows (:data:`FATROP_KEEPOUT_TOL`).
 
 The solver is called as one CasADi function (warm start, parameters and
 multipliers in, solution out) through numpy buffers
@@ -48,16 +48,28 @@ from ..bounds import bounded, check_ranges
 from ..command import Command, SolveInfo, Status
 from ..errors import ProblemError
 from ..fastcall import FastFunction
-from ..interrupts import CASADI_OSQP_LIBRARY, osqp_interrupt_flag, raise_if_interrupt, raise_if_interrupted
+from ..interrupts import (
+    CASADI_OSQP_LIBRARY,
+    osqp_interrupt_flag,
+    raise_if_interrupt,
+    raise_if_interrupted,
+    signals_seen,
+)
 from ..model import NU, NX, SPEED_UNIT_M_S, DynamicModel, UnicycleModel
 from ..problem import Problem
 from ..references import Point, Reference
 from . import terminal
 from .base import Controller
+from .keepout import KeepOutParams
 from .ocp import Integrator, ModelKind, TrackingOcp
 
 log = logging.getLogger(__name__)
 
+
+
+#: fatrop's tolerance with keep-out rows: at 1e-8 it stalls in front of an active obstacle (return flags 1, 2
+#: and 4 on the sine with a post, measured), at 1e-6 every sample converges.
+FATROP_KEEPOUT_TOL = 1e-6
 
 
 class PointHeading(enum.Enum):
@@ -78,8 +90,8 @@ class NlpSolver(enum.Enum):
 
 
 @dataclass(frozen=True)
-class NmpcParams:
-    """``controller.<param>`` settings of the nonlinear MPCs.
+class NmpcParams(KeepOutParams):
+    """``controller.<param>`` settings of the nonlinear MPCs: these, and the keep-out rows' (``KeepOutParams``).
 
     Parameters
     ----------
@@ -113,6 +125,9 @@ class NmpcParams:
         ``hold_enter`` σ of the target, resume when the mean of the estimates
         while holding leaves ``hold_resume`` σ (≥ ``hold_enter``). 0 switches
         the mode off; without noise (the ideal plant) it never engages.
+    keepout_spacing : float
+        The most the robot moves (at ``limits.wheel_speed``) between two
+        instants at which an obstacle is checked, m (:mod:`.keepout`).
     """
 
     integrator: Integrator = Integrator.RK4
@@ -124,6 +139,7 @@ class NmpcParams:
     point_heading: PointHeading = PointHeading.AUTO
     hold_enter: float = bounded(1.0, 0.0, 3.0, "σ")
     hold_resume: float = bounded(1.0, 0.0, 3.0, "σ")
+    keepout_spacing: float = bounded(0.02, 0.001, 1.0, "m")
 
     def __post_init__(self) -> None:
         check_ranges(self, "controller.")
@@ -213,6 +229,12 @@ class PredictiveBase(Controller):
         sigma = terminal.position_noise(problem)
         self._hold_radii = (self.params.hold_enter * sigma, self.params.hold_resume * sigma)
         self._hold = terminal.HoldState()
+        # The obstacles and walls, as the OCP's parameters take them.
+        self._world = self.ocp.keepout.world_values(problem)
+
+    def check(self, problem: Problem) -> None:
+        """Refuse more obstacles than ``controller.max_obstacles`` before anything is built."""
+        self.params.keepout(problem, self.params.keepout_spacing)
 
     def hold_command(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command | None:
         """The terminal mode's zero command while the robot holds at a point target; None when the MPC runs.
@@ -237,13 +259,16 @@ class PredictiveBase(Controller):
         pose = np.asarray(pose, dtype=float)[:NX]
         return np.concatenate([pose, self._wheels]) if self._dynamic else pose
 
-    def _send(self, u: np.ndarray, status: Status, iterations: int, elapsed: float) -> Command:
-        """Command the model input ``u`` as (v, ω), and predict the wheels' response over the loop's sample."""
+    def _send(self, u: np.ndarray, status: Status, iterations: int, elapsed: float, slack: float = 0.0) -> Command:
+        """Command the model input ``u`` as (v, ω), and predict the wheels' response over the loop's sample.
+
+        ``slack``: the largest keep-out slack of the plan, m (reported in the command's SolveInfo).
+        """
         self._u_prev = np.asarray(u, dtype=float).copy()
         if self._wheel_steps is not None:  # the dynamic model
             self._wheels = self._wheel_steps(self._wheels, self._u_prev / SPEED_UNIT_M_S, self.problem.dt)[0].copy()
         v, omega = self._to_unicycle @ self._u_prev
-        return Command(float(v), float(omega), SolveInfo(status, iterations, elapsed))
+        return Command(float(v), float(omega), SolveInfo(status, iterations, elapsed, slack))
 
     def _within_limits(self, u: np.ndarray) -> np.ndarray:
         limit = self.problem.limits.wheel_speed
@@ -252,12 +277,12 @@ class PredictiveBase(Controller):
         return self._model.within_wheel_limit(u, limit)
 
     def accept(self, t: float, X: np.ndarray, U: np.ndarray, iterations: int, started: float,
-               solve_time: float | None = None) -> Command:
-        """Store a solved plan and command its first input (clipped to the wheel limit)."""
+               solve_time: float | None = None, slack: float = 0.0) -> Command:
+        """Store a solved plan and command its first input (clipped to the wheel limit); ``slack`` in m."""
         self.plan = Plan(t, X, U, self._h)
         u = self._within_limits(U[0])
         elapsed = time.perf_counter() - started if solve_time is None else solve_time
-        return self._send(u, Status.OK, iterations, elapsed)
+        return self._send(u, Status.OK, iterations, elapsed, slack)
 
     def preview(self, t: float, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
         """Reference poses at t + j·h (j = 0 … Np) and the model inputs holding the reference (j = 0 … Np−1).
@@ -323,17 +348,21 @@ def build_ocp(problem: Problem, params: NmpcParams) -> TrackingOcp:
     aim = params.point_heading is PointHeading.AIM or (params.point_heading is PointHeading.AUTO
                                                        and not heading_given)
     at_point = terminal.target_of(reference) is not None
+    keepout = params.keepout(problem, params.keepout_spacing)
     return TrackingOcp.build(problem, params.integrator, params.substeps, params.terminal_weight, params.model,
-                             at_point and aim)
+                             at_point and aim, keepout)
 
 
 def export_kind(kind: str, ocp: TrackingOcp) -> str:
-    """The generated code's cache kind: ``kind``, marked ``-aim`` when the OCP aims at a point target.
+    """The generated code's cache kind: ``kind``, with ``-aim`` and the keep-out rows' structure.
 
-    The cache key ignores the reference (the libraries take it as parameters), but the aim residual is
-    in the code itself.
+    ``-aim`` when the OCP aims at a point target; ``-keepout2x6w``: two obstacle slots checked at six
+    instants per stage, and the walls (:attr:`.keepout.KeepOut.signature`).
+
+    The cache key ignores the reference, the obstacles and the walls (the libraries take them as parameters),
+    but the aim residual and the number of keep-out rows are in the code itself.
     """
-    return f"{kind}-aim" if ocp.weights.aim else kind
+    return f"{kind}-aim{ocp.keepout.signature}" if ocp.weights.aim else f"{kind}{ocp.keepout.signature}"
 
 
 class Nmpc(PredictiveBase):
@@ -349,18 +378,20 @@ class Nmpc(PredictiveBase):
             self._check_fatrop(problem)
         super().reset(problem)
         ocp = self.ocp
-        nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ocp.constraints}
+        nlp = {"x": ocp.nlp_x, "p": ocp.p, "f": ocp.nlp_cost, "g": ocp.constraints}
         if self.params.compiled:
             if kind is not NlpSolver.SQP_QRQP:
                 raise ProblemError(f"controller.compiled: only sqpmethod with qrqp can be generated, not "
                                    f"controller.solver={kind.value}; valid: controller.solver=sqp-qrqp")
             # The generated sqpmethod reports no statistics: success is judged from the result.
             self._solver = codegen.load(self.export(problem))[0]
-            self._constraints = FastFunction(ca.Function("g", [ocp.w, ocp.p], [ocp.constraints]))
+            self._constraints = FastFunction(ca.Function("g", [ocp.nlp_x, ocp.p], [ocp.constraints]))
         else:
             plugin, options = _solver_options(kind, dict(problem.solver))
             if kind is NlpSolver.FATROP:
                 options = {"equality": [bool(e) for e in ocp.is_equality], **options}
+                if ocp.n_slack and "fatrop.tol" not in problem.solver:
+                    options["fatrop.tol"] = FATROP_KEEPOUT_TOL
             try:
                 self._solver = ca.nlpsol("nmpc", plugin, nlp, options)
             except RuntimeError as exc:
@@ -370,6 +401,12 @@ class Nmpc(PredictiveBase):
         self._lbg, self._ubg = ocp.bounds
         self._call = self._solver_call(self._solver)
         self._lam_g: np.ndarray = np.zeros(len(self._lbg))  # nlpsol's own default
+        # The slacks' warm start: how far each keep-out row of the guess is violated.
+        needed = ca.vertcat(*[ocp.keepout.slack_needed(ocp.keepout_rows(
+            ocp.w[ocp.layout.state_index(j)], ocp.w[ocp.layout.input_index(j)], ocp.p[ocp.world_index]))
+            for j in range(ocp.layout.Np)])
+        self._slack_guess = FastFunction(ca.Function("slack_guess", [ocp.w, ocp.p], [needed])) \
+            if ocp.n_slack else None
         osqp_inside = kind is NlpSolver.SQP_OSQP and not self.params.compiled
         self._qp_interrupted = osqp_interrupt_flag(CASADI_OSQP_LIBRARY) if osqp_inside else None
 
@@ -385,9 +422,9 @@ class Nmpc(PredictiveBase):
 
     def _solver_call(self, solver: ca.Function) -> FastFunction:
         """``(w0, p, lam_g0) -> (w, lam_g)``: one call of ``solver`` with the OCP's constant bounds."""
-        n_w, n_p, n_g = self.ocp.layout.n_w, self.ocp.n_p, len(self._lbg)
+        n_w, n_p, n_g = self.ocp.nlp_x.shape[0], self.ocp.n_p, len(self._lbg)
         w0, p, lam_g0 = ca.MX.sym("w0", n_w), ca.MX.sym("p", n_p), ca.MX.sym("lam_g0", n_g)
-        result = solver(x0=w0, p=p, lbg=self._lbg, ubg=self._ubg, lam_g0=lam_g0)
+        result = solver(x0=w0, p=p, lbx=self.ocp.nlp_lower, lbg=self._lbg, ubg=self._ubg, lam_g0=lam_g0)
         return FastFunction(ca.Function("nmpc_call", [w0, p, lam_g0], [result["x"], result["lam_g"]],
                                        ["w0", "p", "lam_g0"], ["w", "lam_g"]))
 
@@ -397,7 +434,7 @@ class Nmpc(PredictiveBase):
         ocp = build_ocp(problem, params)
 
         def solver() -> list[ca.Function]:
-            nlp = {"x": ocp.w, "p": ocp.p, "f": ocp.cost, "g": ocp.constraints}
+            nlp = {"x": ocp.nlp_x, "p": ocp.p, "f": ocp.nlp_cost, "g": ocp.constraints}
             plugin, options = _solver_options(NlpSolver.SQP_QRQP, dict(problem.solver))
             return [ca.nlpsol("nmpc_sqp", plugin, nlp, options)]
 
@@ -421,13 +458,14 @@ class Nmpc(PredictiveBase):
         What :func:`nmpc_khepera.interrupts.solve` does for a solver called with dictionaries.
         """
         where = self._solver.name()
-        try:
-            w, lam_g = self._call(w0, p, self._lam_g)
-            stats = {} if self.params.compiled else self._call.stats()
-        except Exception as exc:
-            raise_if_interrupt(exc, where)
-            raise
-        raise_if_interrupted(stats, where, self._qp_interrupted)
+        with signals_seen() as signalled:
+            try:
+                w, lam_g = self._call(w0, p, self._lam_g)
+                stats = {} if self.params.compiled else self._call.stats()
+            except Exception as exc:
+                raise_if_interrupt(exc, where)
+                raise
+        raise_if_interrupted(stats, where, self._qp_interrupted, signalled)
         return w, lam_g, stats
 
     def _step(self, t: float, x_hat: np.ndarray, reference: Reference) -> Command:
@@ -438,16 +476,20 @@ class Nmpc(PredictiveBase):
         x_hat = self.full_state(x_hat)
         poses, inputs = self.preview(t, reference)
         X0, U0 = self.initial_guess(t, x_hat, poses, inputs)
-        p = np.concatenate([x_hat, poses.ravel(), inputs.ravel(), self._u_prev])  # TrackingOcp.parameters
-        w, lam_g, stats = self._solve(self.ocp.layout.join(X0, U0), p)
+        p = np.concatenate([x_hat, poses.ravel(), inputs.ravel(), self._u_prev, self._world])  # TrackingOcp.parameters
+        w0 = self.ocp.layout.join(X0, U0)
+        if self._slack_guess is not None:
+            w0 = self.ocp.to_nlp(w0, self._slack_guess(w0, p)[0])
+        x, lam_g, stats = self._solve(w0, p)
         if self.params.compiled:
-            g = self._constraints(w, p)[0]
+            g = self._constraints(x, p)[0]
             feasible = np.all(np.isfinite(g)) and np.all(g >= self._lbg - 1e-6) and np.all(g <= self._ubg + 1e-6)
             stats = {"success": bool(feasible), "iter_count": 0}
         iterations = int(stats.get("iter_count", 0))
-        if not stats.get("success", False) or not np.all(np.isfinite(w)):
+        if not stats.get("success", False) or not np.all(np.isfinite(x)):
             status = Status.MAX_ITER if "Maximum" in str(stats.get("return_status", "")) else Status.FALLBACK
             return self.fallback(t, status, iterations, started)
+        w, slack = self.ocp.from_nlp(x) if self._slack_guess is not None else (x, np.zeros(0))
         X, U = self.ocp.layout.split(w)
         self._lam_g = lam_g.copy()  # rebound, not changed in place (Controller.feedback's snapshot)
-        return self.accept(t, X, U, iterations, started)
+        return self.accept(t, X, U, iterations, started, slack=float(np.max(slack, initial=0.0)))

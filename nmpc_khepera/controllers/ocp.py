@@ -17,9 +17,15 @@ the full NLP and the Gauss–Newton real-time iteration:
 
 Wheel bounds |V_l|, |V_r| ≤ ``limits.wheel_speed`` are the linear
 inequalities −V ≤ W u ≤ V, with W the Jacobian of the CasADi wheel map.
+Obstacles and walls are soft keep-out rows h(F(X_j, U_j)) + S_j ≥ 0, S_j ≥ 0,
+with slacks S_j priced in the cost (:mod:`.keepout`); the obstacles and walls
+are parameters.
 The NLP's constraints g are laid out stage by stage as fatrop's structure
 detection needs: X_0 − x̂, then for each stage the gap X_{j+1} − F(X_j, U_j)
-followed by the stage's wheel rows.
+followed by the stage's wheel rows and keep-out rows; the NLP's decision
+vector orders the slacks S_j after the stage's X_j and U_j
+(:attr:`TrackingOcp.nlp_x`), and bounds them below by zero
+(:attr:`TrackingOcp.nlp_lower`; fatrop converges with the bound, not with rows S_j ≥ 0).
 
 Two prediction models (:class:`ModelKind`): the kinematic unicycle, and the
 dynamic model of :class:`nmpc_khepera.model.DynamicModel` (``nmpc-dyn``) whose
@@ -41,6 +47,7 @@ import numpy as np
 
 from ..model import NU, NX, NX_DYNAMIC, SPEED_UNIT_M_S, Discretisation, DynamicModel, UnicycleModel, rk4_step
 from ..problem import Problem
+from .keepout import KeepOut
 
 
 class Integrator(enum.Enum):
@@ -179,6 +186,8 @@ class OcpModel:
         B with the bounded wheel quantities B u (|B u| ≤ ``limits.wheel_speed``).
     input_reference : casadi.Function
         ``(v, ω) -> u``: the input that holds the reference's (v, ω) in steady state.
+    flow : casadi.Function
+        ``(x, u, τ) -> x(τ)``: the state τ s into a stage (τ = the prediction step gives ``dynamics``).
     """
 
     kind: ModelKind
@@ -188,6 +197,7 @@ class OcpModel:
     to_unicycle: np.ndarray
     bound_matrix: np.ndarray
     input_reference: ca.Function
+    flow: ca.Function
 
     @classmethod
     def build(cls, problem: Problem, kind: ModelKind, integrator: Integrator, substeps: int) -> "OcpModel":
@@ -195,9 +205,13 @@ class OcpModel:
         unicycle = UnicycleModel(problem.model.axle_length)
         W = unicycle.wheel_matrix
         vw = ca.SX.sym("vw", NU)
+        tau = ca.SX.sym("tau")
         if kind is ModelKind.KINEMATIC:
+            x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+            partial = unicycle.step(Discretisation.ARCS)(x, u, tau) if integrator is Integrator.ARCS \
+                else rk4_step(x, u, tau, substeps)
             return cls(kind, NX, NU, discrete_dynamics(problem, integrator, substeps), np.eye(NU), W,
-                       ca.Function("input_reference", [vw], [vw]))
+                       ca.Function("input_reference", [vw], [vw]), ca.Function("flow", [x, u, tau], [partial]))
         motors = problem.model.motors
         dynamic = DynamicModel(motors, problem.model.axle_length)
         z, c = ca.SX.sym("z", NX_DYNAMIC), ca.SX.sym("c", NU)
@@ -206,6 +220,7 @@ class OcpModel:
         # The motors take units; the OCP's input is the same command in m/s (units · 8 mm/s).
         z_next = dynamic.smooth_step(z, c / SPEED_UNIT_M_S, problem.prediction_dt, substeps)
         F = ca.Function("F", [z, c], [z_next], ["x", "u"], ["x_next"])
+        flow = ca.Function("flow", [z, c, tau], [dynamic.smooth_step(z, c / SPEED_UNIT_M_S, tau, substeps)])
         wheels = ca.mtimes(ca.DM(W), vw)
         # The steady-state command of each wheel: k s (|u| − d) = |V| ⇒ u = V/(k s) + d·sign V.
         commands = ca.vertcat(*[
@@ -213,14 +228,15 @@ class OcpModel:
             for i, motor in enumerate((motors.left, motors.right))
         ])
         return cls(kind, NX_DYNAMIC, NU, F, np.linalg.inv(W), np.eye(NU),
-                   ca.Function("input_reference", [vw], [commands]))
+                   ca.Function("input_reference", [vw], [commands]), flow)
 
 
 @dataclass
 class TrackingOcp:
     """The OCP's symbols: decision vector, parameters, residuals, constraints.
 
-    Parameters p = (x̂, r_0 … r_Np (poses), u_r,0 … u_r,Np−1 (reference inputs), u_prev).
+    Parameters p = (x̂, r_0 … r_Np (poses), u_r,0 … u_r,Np−1 (reference inputs), u_prev, world), world the
+    obstacles and walls of :meth:`.keepout.KeepOut.world_values` (empty without keep-out rows).
     """
 
     layout: OcpLayout
@@ -236,12 +252,55 @@ class TrackingOcp:
     constraints: ca.SX  # all of g, stage by stage: X_0 − x̂, then (X_{j+1} − F(X_j, U_j), W U_j) for each stage
     is_equality: np.ndarray  # which rows of ``constraints`` are equalities
     weights: OcpWeights  # the residuals' weights (the structured RTI builds its stages from them)
+    keepout: KeepOut  # the soft keep-out rows (obstacles, walls)
+    slack: ca.SX  # S_0 … S_{Np−1}: the slacks of the keep-out rows of nodes 1 … Np
+    keepout_rows: ca.Function  # (x, u, world) -> h: a stage's keep-out rows (inside it and at the node after it)
+    lower: np.ndarray  # lbg of ``constraints``
+    upper: np.ndarray  # ubg of ``constraints``
+    nlp_x: ca.SX  # the NLP's decision vector: (w, slack) ordered stage by stage (X_j, U_j, S_j)
+    nlp_order: np.ndarray  # nlp_x = vertcat(w, slack)[nlp_order]
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(lbg, ubg) of ``constraints``: zero for the equalities, ±wheel_limit for the wheels."""
-        lower = np.where(self.is_equality, 0.0, -self.wheel_limit)
-        return lower, -lower
+        """(lbg, ubg) of ``constraints``: zero for the equalities, ±wheel_limit for the wheels, [0, ∞) for the rest."""
+        return self.lower, self.upper
+
+    @property
+    def n_slack(self) -> int:
+        """Number of slacks: slacks per stage (one per obstacle slot and wall) × Np."""
+        return self.slack.shape[0]
+
+    @property
+    def world_index(self) -> slice:
+        """Where the world parameters sit in p (at its end)."""
+        return slice(self.n_p - self.keepout.n_world, self.n_p)
+
+    @property
+    def u_prev_index(self) -> slice:
+        """Where u(k−1) sits in p."""
+        end = self.n_p - self.keepout.n_world
+        return slice(end - self.nu, end)
+
+    @property
+    def nlp_lower(self) -> np.ndarray:
+        """The lower bounds (lbx) of the NLP's decision vector: −∞, and 0 for the slacks."""
+        both = np.concatenate([np.full(self.layout.n_w, -np.inf), np.zeros(self.n_slack)])
+        return both[self.nlp_order]
+
+    @property
+    def nlp_cost(self) -> ca.SX:
+        """The NLP's cost: Σ of squared residuals plus the slacks' price."""
+        return self.cost + self.keepout.penalty(self.slack)
+
+    def to_nlp(self, w: np.ndarray, slack: np.ndarray) -> np.ndarray:
+        """The NLP's decision vector of a decision vector w and slacks."""
+        return np.concatenate([w, slack])[self.nlp_order]
+
+    def from_nlp(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(w, slack) of the NLP's decision vector."""
+        both = np.empty_like(x)
+        both[self.nlp_order] = x
+        return both[: self.layout.n_w], both[self.layout.n_w :]
 
     @property
     def n_p(self) -> int:
@@ -255,10 +314,12 @@ class TrackingOcp:
 
     @classmethod
     def build(cls, problem: Problem, integrator: Integrator, substeps: int, terminal_weight: float,
-              kind: ModelKind = ModelKind.KINEMATIC, aim: bool = False) -> "TrackingOcp":
+              kind: ModelKind = ModelKind.KINEMATIC, aim: bool = False,
+              keepout: KeepOut = KeepOut()) -> "TrackingOcp":
         """The multiple-shooting OCP of ``problem`` on the chosen model and integrator.
 
         ``aim``: the heading residual aims at the target (a point target with a free heading, :func:`state_residual`).
+        ``keepout``: the soft keep-out rows (none by default).
         """
         Np, Nc = problem.horizon.Np, problem.horizon.Nc
         model = OcpModel.build(problem, kind, integrator, substeps)
@@ -271,11 +332,25 @@ class TrackingOcp:
         refs = ca.SX.sym("refs", NX, Np + 1)
         u_refs = ca.SX.sym("u_refs", nu, Np)
         u_prev = ca.SX.sym("u_prev", nu)
+        world = ca.SX.sym("world", keepout.n_world)
+        rows, n_s = keepout.rows, keepout.slack_rows
+        slack = ca.SX.sym("s", n_s * Np)
+        S = [slack[n_s * j : n_s * (j + 1)] for j in range(Np)]
+        E = ca.DM(keepout.expansion)
+        x_s, u_s = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+        # The node after the stage is F itself (not the flow at τ = h: the same map, but the very same numbers).
+        positions = [model.flow(x_s, u_s, tau)[:2] for tau in keepout.instants(problem.prediction_dt)[:-1]]
+        positions.append(F(x_s, u_s)[:2])
+        keepout_rows = ca.Function("keepout_rows", [x_s, u_s, world], [keepout.constraint(positions, world)],
+                                   ["x", "u", "world"], ["h"])
         X = [w[layout.state_index(j)] for j in range(Np + 1)]
         U = [w[layout.input_index(j)] for j in range(Np)]
         residuals: list = []  # expressions and weighted numbers
         equalities, wheels = [X[0] - x_hat], []
         constraints, kinds = [X[0] - x_hat], [True] * nx
+        lower, upper = [0.0] * nx, [0.0] * nx
+        limit = problem.limits.wheel_speed
+        nlp_pieces: list = []
         previous = u_prev
         for j in range(Np):
             residuals.append(state_residual(X[j], refs[:, j], weights.state, weights.aim))
@@ -285,6 +360,9 @@ class TrackingOcp:
             # fatrop's structure detection wants the gap as X_{j+1} − F(X_j, U_j), before the stage's path rows.
             constraints.append(X[j + 1] - x_next)
             kinds += [True] * nx
+            lower += [0.0] * nx
+            upper += [0.0] * nx
+            nlp_pieces.append(X[j])
             if j <= Nc:
                 if np.any(weights.increments):
                     residuals.append(weights.increments * ca.mtimes(T, U[j] - previous))
@@ -292,11 +370,25 @@ class TrackingOcp:
                 wheels.append(ca.mtimes(B, U[j]))
                 constraints.append(wheels[-1])
                 kinds += [False] * NU
+                lower += [-limit] * NU
+                upper += [limit] * NU
+                nlp_pieces.append(U[j])
+            if rows:
+                # The node after the stage, on the stage's own prediction: rows of this stage's X_j and U_j only.
+                constraints.append(keepout_rows(X[j], U[j], world) + ca.mtimes(E, S[j]))
+                kinds += [False] * rows
+                lower += [0.0] * rows
+                upper += [math.inf] * rows
+                nlp_pieces.append(S[j])
         residuals.append(weights.terminal * state_residual(X[Np], refs[:, Np], weights.state, weights.aim))
-        p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev)
+        nlp_pieces.append(X[Np])
+        p = ca.vertcat(x_hat, ca.vec(refs), ca.vec(u_refs), u_prev, world)
+        # Where each piece of the NLP's vector sits in vertcat(w, slack): the same symbols, reordered.
+        both, nlp_x = ca.vertcat(w, slack), ca.vertcat(*nlp_pieces)
+        order = np.asarray(ca.Function("order", [both], [nlp_x])(np.arange(both.shape[0]))).ravel().astype(int)
         return cls(layout, model, w, p, ca.vertcat(*residuals), ca.vertcat(*equalities), ca.vertcat(*wheels),
-                   model.bound_matrix, problem.limits.wheel_speed, F, ca.vertcat(*constraints), np.array(kinds),
-                   weights)
+                   model.bound_matrix, limit, F, ca.vertcat(*constraints), np.array(kinds),
+                   weights, keepout, slack, keepout_rows, np.array(lower), np.array(upper), nlp_x, order)
 
     @property
     def nx(self) -> int:
@@ -308,7 +400,14 @@ class TrackingOcp:
         """Input size of the prediction model."""
         return self.layout.nu
 
-    def parameters(self, x_hat, reference_poses: np.ndarray, reference_inputs: np.ndarray, u_prev) -> np.ndarray:
-        """Numeric p from the state, reference poses (Np+1, 3), reference inputs (Np, nu) and u(k−1)."""
+    def parameters(self, x_hat, reference_poses: np.ndarray, reference_inputs: np.ndarray, u_prev,
+                   world: np.ndarray | None = None) -> np.ndarray:
+        """Numeric p from the state, reference poses (Np+1, 3), reference inputs (Np, nu), u(k−1) and the world.
+
+        ``world``: :meth:`.keepout.KeepOut.world_values` (required when the OCP has keep-out rows).
+        """
+        world = np.zeros(0) if world is None else np.asarray(world, float)
+        if world.size != self.keepout.n_world:
+            raise ValueError(f"parameters: the world has {world.size} values, the OCP takes {self.keepout.n_world}")
         return np.concatenate([np.asarray(x_hat, float), reference_poses.ravel(), reference_inputs.ravel(),
-                               np.asarray(u_prev, float)])
+                               np.asarray(u_prev, float), world])

@@ -31,10 +31,14 @@ Each stage is one small SX function; the recursions chain Np calls to it in
 MX, so the generated C holds each stage function once and its size does not
 grow with Np (Np = 100 compiles in seconds).
 
-With a wheel bound violated anywhere in the horizon, the bounded step
-condenses the stage data it was given onto the inputs (only then, in the
-feedback) and solves that dense QP with DAQP under an iteration cap; a
-capped or failed QP makes the controller fall back on its shifted plan.
+With a wheel bound or a keep-out row (:mod:`.keepout`: c + C_z δz + C_u δu ≥ 0,
+each stage's own, linearised with its residual) violated anywhere in the
+horizon, the bounded step condenses the stage data it was given onto the
+inputs (only then, in the feedback) and solves that dense QP, its keep-out
+rows softened by slacks, with DAQP under an iteration cap
+(:func:`.rti_qp.bounded_step`); a capped or failed QP makes the controller
+fall back on its shifted plan. Without a violated row the step is the
+Riccati one, and its slack is zero.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ import numpy as np
 
 from ..problem import Problem
 from .ocp import TrackingOcp, state_residual
+from .rti_qp import bounded_step
 
 
 @dataclass(frozen=True)
@@ -117,9 +122,10 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     linearise : casadi.Function
         ``(w̄, p) -> data``: the stages linearised around w̄ and the backward pass.
     feedback : casadi.Function
-        ``(data, w̄, x̂) -> (w, violated)``: the forward pass, and whether a wheel bound is violated.
+        ``(data, w̄, x̂) -> (w, violated)``: the forward pass, and whether a wheel bound or keep-out row is violated.
     feedback_qp : casadi.Function
-        ``(data, w̄, x̂) -> (w, ok)``: the step of the bounded QP (condensed from the stage data, DAQP).
+        ``(data, w̄, x̂) -> (w, ok, slack)``: the step of the bounded QP (condensed from the stage data, DAQP),
+        and its largest keep-out slack (m).
     n_data : int
         Length of the packed data.
     """
@@ -134,6 +140,8 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     x, carried, u = ca.SX.sym("x", nx), ca.SX.sym("carried", nu), ca.SX.sym("u", nu)
     x_next, pose_ref, u_ref = ca.SX.sym("x_next", nx), ca.SX.sym("pose_ref", 3), ca.SX.sym("u_ref", nu)
     P, p = ca.SX.sym("P", nz, nz), ca.SX.sym("p", nz)
+    world = ca.SX.sym("world", ocp.keepout.n_world)
+    n_o = ocp.keepout.rows
     z = ca.vertcat(x, carried)
 
     def stage(applied, decision: bool):
@@ -145,19 +153,24 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
         z_next = ca.vertcat(f, applied)
         A = ca.jacobian(z_next, z)
         d = ca.vertcat(f - x_next, ca.DM.zeros(nu))
-        return r, ca.jacobian(r, z), z_next, A, d
+        c = ocp.keepout_rows(x, applied, world)  # the stage's keep-out rows, c + C_z δz (+ C_u δu) ≥ 0
+        return r, ca.jacobian(r, z), z_next, A, d, c, ca.jacobian(c, z)
 
-    r, Jz, z_next, A, d = stage(u, True)
+    r, Jz, z_next, A, d, c, Cz = stage(u, True)
     Ju, B = ca.jacobian(r, u), ca.jacobian(z_next, u)
     P_prev, p_prev, K, k = _riccati_update(Jz, Ju, r, A, B, d, P, p)
     decision_outputs = {"K": K, "k": k, "A": A, "B": B, "d": d, "Jz": Jz, "Ju": Ju, "r": r}
-    decision_step = ca.Function("rti_stage", [x, carried, u, x_next, pose_ref, u_ref, P, p],
+    if n_o:
+        decision_outputs.update({"c": c, "Cz": Cz, "Cu": ca.jacobian(c, u)})
+    decision_step = ca.Function("rti_stage", [x, carried, u, x_next, pose_ref, u_ref, P, p, world],
                                 [ca.densify(P_prev), ca.densify(p_prev)]
                                 + [ca.densify(ca.vec(v)) for v in decision_outputs.values()])
-    r_h, Jz_h, _, A_h, d_h = stage(carried, False)
+    r_h, Jz_h, _, A_h, d_h, c_h, Cz_h = stage(carried, False)
     P_held, p_held, _, _ = _riccati_update(Jz_h, None, r_h, A_h, None, d_h, P, p)
     held_outputs = {"A": A_h, "d": d_h, "Jz": Jz_h, "r": r_h}
-    held_step = ca.Function("rti_stage_held", [x, carried, x_next, pose_ref, u_ref, P, p],
+    if n_o:
+        held_outputs.update({"c": c_h, "Cz": Cz_h})
+    held_step = ca.Function("rti_stage_held", [x, carried, x_next, pose_ref, u_ref, P, p, world],
                             [ca.densify(P_held), ca.densify(p_held)]
                             + [ca.densify(ca.vec(v)) for v in held_outputs.values()])
     r_N = weights.terminal * state_residual(x, pose_ref, weights.state, weights.aim)
@@ -173,16 +186,18 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     U = [w_bar[layout.input_index(j)] for j in range(Np)]
     refs = ca.reshape(params[nx : nx + 3 * (Np + 1)], 3, Np + 1)
     u_refs = ca.reshape(params[nx + 3 * (Np + 1) : nx + 3 * (Np + 1) + nu * Np], nu, Np)
-    u_prev = params[ocp.n_p - nu :]
+    u_prev = params[ocp.u_prev_index]
+    world_p = params[ocp.world_index]
     carried_at = [u_prev] + [U[j] for j in range(Np)]  # the input applied before stage j
     P_N, p_N = terminal(X[Np], carried_at[Np], refs[:, Np])
     P_j, p_j = P_N, p_N
     packed: list = [None] * Np
     for j in reversed(range(Np)):
         if j <= Nc:
-            P_j, p_j, *out = decision_step(X[j], carried_at[j], U[j], X[j + 1], refs[:, j], u_refs[:, j], P_j, p_j)
+            P_j, p_j, *out = decision_step(X[j], carried_at[j], U[j], X[j + 1], refs[:, j], u_refs[:, j], P_j, p_j,
+                                           world_p)
         else:
-            P_j, p_j, *out = held_step(X[j], carried_at[j], X[j + 1], refs[:, j], u_refs[:, j], P_j, p_j)
+            P_j, p_j, *out = held_step(X[j], carried_at[j], X[j + 1], refs[:, j], u_refs[:, j], P_j, p_j, world_p)
         packed[j] = ca.vertcat(*out)
     packed.append(ca.vertcat(ca.vec(P_N), p_N))
     linearise = ca.Function("rti_linearise", [w_bar, params], [ca.densify(ca.vertcat(*packed))], ["w_bar", "p"],
@@ -227,6 +242,30 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
                 parts.append(U_bar[j] + du_all[j])
         return ca.densify(ca.vertcat(*parts))  # the layout's order: X_0, U_0, X_1, U_1, …
 
+    # The keep-out rows of a stage after a step: one SX function per kind of stage, called once per stage.
+    dz_s = ca.SX.sym("dz", nz)
+    if n_o:
+        c_s, Cz_s, Cu_s = ca.SX.sym("c", n_o), ca.SX.sym("Cz", n_o * nz), ca.SX.sym("Cu", n_o * nu)
+        rows_decision = ca.Function("rti_keepout", [c_s, Cz_s, Cu_s, dz_s, du_in],
+                                    [c_s + ca.mtimes(ca.reshape(Cz_s, n_o, nz), dz_s)
+                                     + ca.mtimes(ca.reshape(Cu_s, n_o, nu), du_in)])
+        rows_held = ca.Function("rti_keepout_held", [c_s, Cz_s, dz_s],
+                                [c_s + ca.mtimes(ca.reshape(Cz_s, n_o, nz), dz_s)])
+
+    def block(j, name):
+        offset, item = blocks.offsets[j][name]
+        return data[offset : offset + item.size]
+
+    def keepout_after(dz_all, du_all):
+        """The keep-out rows of every stage after the step (δz_j, δu_j)."""
+        rows = []
+        for j in range(Np):
+            if j <= Nc:
+                rows.append(rows_decision(block(j, "c"), block(j, "Cz"), block(j, "Cu"), dz_all[j], du_all[j]))
+            else:
+                rows.append(rows_held(block(j, "c"), block(j, "Cz"), dz_all[j]))
+        return ca.vertcat(*rows)
+
     dz_all, du_all, dz = [dz0], [], dz0
     for j in range(Np):
         dz, du = step_from(dz, j)
@@ -235,6 +274,8 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
             du_all.append(du)
     wheels = ca.vertcat(*[ca.mtimes(W, U_bar[j] + du_all[j]) for j in range(Nc + 1)])
     violated = ca.mmax(ca.fabs(wheels)) > limit
+    if n_o:
+        violated = ca.logic_or(violated, ca.mmin(keepout_after(dz_all, du_all)) < 0)
     inputs, names = [data, w_in, x_hat], ["data", "w_bar", "x_hat"]
     feedback = ca.Function("rti_feedback", inputs, [updated(dz_all, du_all), ca.densify(violated)], names,
                            ["w", "violated"])
@@ -243,18 +284,25 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     n_u = nu * (Nc + 1)
     Phi = ca.densify(ca.MX.zeros(nz, n_u))  # ∂δz_j/∂δU, dense: one sparsity pattern for every stage
     free = dz0  # δz_j with δU = 0
-    rows_N, rows_e = [], []
+    rows_N, rows_e, keepout_N, keepout_o = [], [], [], []
     for j in range(Np):
         Jz_j, r_j = blocks.get(data, j, "Jz"), blocks.get(data, j, "r")
         A_j, d_j = blocks.get(data, j, "A"), blocks.get(data, j, "d")
+        if n_o:  # the keep-out rows in δU: C_z (Φ δU + free) + C_u δu_j + c
+            Cz_j = blocks.get(data, j, "Cz")
+            keepout_o.append(blocks.get(data, j, "c") + ca.mtimes(Cz_j, free))
         if j <= Nc:
             select = ca.DM.zeros(nu, n_u)
             select[:, nu * j : nu * (j + 1)] = ca.DM.eye(nu)
             Ju_j, B_j = blocks.get(data, j, "Ju"), blocks.get(data, j, "B")
             rows_N.append(ca.densify(ca.mtimes(Jz_j, Phi) + ca.mtimes(Ju_j, select)))
+            if n_o:
+                keepout_N.append(ca.densify(ca.mtimes(Cz_j, Phi) + ca.mtimes(blocks.get(data, j, "Cu"), select)))
             Phi = ca.densify(ca.mtimes(A_j, Phi) + ca.mtimes(B_j, select))
         else:
             rows_N.append(ca.mtimes(Jz_j, Phi))
+            if n_o:
+                keepout_N.append(ca.densify(ca.mtimes(Cz_j, Phi)))
             Phi = ca.mtimes(A_j, Phi)
         rows_e.append(r_j + ca.mtimes(Jz_j, free))
         free = ca.mtimes(A_j, free) + d_j
@@ -267,18 +315,14 @@ def structured_functions(problem: Problem, ocp: TrackingOcp, terminal_weight: fl
     wheels_bar = ca.mtimes(W_all, U_bar_all)
     lower, upper = -limit - wheels_bar, limit - wheels_bar
     du_free = ca.vertcat(*du_all)
-    qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W_all.sparsity()},
-                  {"error_on_fail": False, "daqp": {"iter_limit": qp_iterations * n_u}})
-    du_qp = qp(h=(H + H.T) / 2, g=g, a=W_all, lba=lower, uba=upper, x0=du_free)["x"]
-    total = ca.sum1(du_qp)
-    finite = ca.logic_and(total == total, ca.fabs(total) < np.inf)
-    excess = ca.mmax(ca.fmax(ca.mtimes(W_all, du_qp) - upper, lower - ca.mtimes(W_all, du_qp)))
-    ok = ca.logic_and(finite, excess <= 1e-6 * limit)
+    du_qp, slack, ok = bounded_step((H + H.T) / 2, g, W_all, lower, upper, du_free, limit, qp_iterations,
+                                    ocp.keepout, ca.vertcat(*keepout_N) if n_o else None,
+                                    ca.vertcat(*keepout_o) if n_o else None, Np)
     du_list = [du_qp[nu * j : nu * (j + 1)] for j in range(Nc + 1)]
     dz_all, dz = [dz0], dz0
     for j in range(Np):
         dz, _ = step_from(dz, j, du_list[j] if j <= Nc else None)
         dz_all.append(dz)
-    feedback_qp = ca.Function("rti_feedback_qp", inputs, [updated(dz_all, du_list), ca.densify(ok)], names,
-                              ["w", "ok"])
+    feedback_qp = ca.Function("rti_feedback_qp", inputs, [updated(dz_all, du_list), ca.densify(ok),
+                                                          ca.densify(slack)], names, ["w", "ok", "slack"])
     return linearise, feedback, feedback_qp, blocks.size

@@ -58,6 +58,7 @@ from . import rti_main
 from .nmpc import NmpcParams, Plan, PredictiveBase, export_kind
 from .ocp import OcpLayout, TrackingOcp
 from .riccati import structured_functions
+from .rti_qp import bounded_step
 
 #: Largest Np whose Gauss–Newton products are generated element by element (see rti_functions).
 EXPAND_PRODUCTS_UP_TO = 30
@@ -66,20 +67,6 @@ EXPAND_PRODUCTS_UP_TO = 30
 def _stage_residuals(ocp: TrackingOcp):
     """The residual as a function of (w, p): used for its Jacobians."""
     return ca.Function("residual", [ocp.w, ocp.p], [ocp.residual])
-
-
-def _qp_step(H, g, W, lower, upper, du_free, limit, qp_iterations):
-    """The QP's δU and a success flag (finite, and within the bounds to 1e-6·limit)."""
-    n_u = H.shape[0]
-    # DAQP (dual active set): qrqp returned "success" with bounds violated on these ill-conditioned QPs.
-    # Its iterates are infeasible until it ends, so a capped solve fails the bound check: the plan's fallback.
-    qp = ca.conic("rti_qp", "daqp", {"h": ca.Sparsity.dense(n_u, n_u), "a": W.sparsity()},
-                  {"error_on_fail": False, "daqp": {"iter_limit": qp_iterations * n_u}})
-    du = qp(h=H, g=g, a=W, lba=lower, uba=upper, x0=du_free)["x"]
-    total = ca.sum1(du)
-    finite = ca.logic_and(total == total, ca.fabs(total) < np.inf)
-    excess = ca.mmax(ca.fmax(ca.mtimes(W, du) - upper, lower - ca.mtimes(W, du)))
-    return du, ca.logic_and(finite, excess <= 1e-6 * limit)
 
 
 class Structure(enum.Enum):
@@ -119,9 +106,10 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
         x̂ ignored), data packed in one vector.
     feedback : casadi.Function
         ``feedback(data, w̄, x̂) -> (w, violated)``: the unconstrained step, and
-        whether it violates a wheel bound.
+        whether it violates a wheel bound or a keep-out row.
     feedback_qp : casadi.Function
-        ``feedback_qp(data, w̄, x̂) -> (w, ok)``: the step from the bounded QP.
+        ``feedback_qp(data, w̄, x̂) -> (w, ok, slack)``: the step from the bounded QP
+        (:func:`.rti_qp.bounded_step`), and its largest keep-out slack (m).
     n_data : int
         Length of the packed data vector.
     """
@@ -151,6 +139,10 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
     # Residual linearisation in (δX, δU), then substitute the condensed δX.
     residual = _stage_residuals(ocp)(w_bar, p)
     J = ca.jacobian(residual, w_bar)
+    # Keep-out rows of each stage (on its own prediction), linearised in (δX, δU) and condensed like the residual.
+    world = p[ocp.world_index]
+    keepout_rows = ca.vertcat(*[ocp.keepout_rows(X[j], U_dec[min(j, Nc)], world) for j in range(Np)])
+    J_o = ca.jacobian(keepout_rows, w_bar)
     state_cols = np.concatenate([np.arange(layout.state_index(j).start, layout.state_index(j).stop)
                                  for j in range(Np + 1)])
     input_cols = np.concatenate([np.arange(layout.input_index(i).start, layout.input_index(i).stop)
@@ -160,6 +152,11 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
     a = residual + ca.mtimes(J_x, c_all)
     M = ca.mtimes(J_x, Gamma_all)
     N = ca.mtimes(J_x, Phi_all) + J_u
+    J_ox, J_ou = J_o[:, state_cols.tolist()], J_o[:, input_cols.tolist()]
+    o_bar = keepout_rows + ca.mtimes(J_ox, c_all)  # the rows at δx₀ = 0, δU = 0
+    M_o = ca.mtimes(J_ox, Gamma_all)
+    N_o = ca.mtimes(J_ox, Phi_all) + J_ou
+    n_o = keepout_rows.shape[0]
     W = np.kron(np.eye(Nc + 1), ocp.wheel_matrix)
     wheels_bar = ca.mtimes(ca.DM(W), ca.vertcat(*U_dec))
     # The Gauss–Newton products NᵀN, Nᵀa, NᵀM: expanded element by element (fastest code) up to
@@ -168,16 +165,19 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
     w_mx, p_mx = ca.MX.sym("w_bar", layout.n_w), ca.MX.sym("p", ocp.n_p)
     if Np <= EXPAND_PRODUCTS_UP_TO:
         H, g0, G = ca.mtimes(N.T, N), ca.mtimes(N.T, a), ca.mtimes(N.T, M)
-        condense = ca.Function("rti_condense", [w_bar, p], [H, g0, G, Gamma_all, Phi_all, c_all, wheels_bar])
-        H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = condense(w_mx, p_mx)
+        condense = ca.Function("rti_condense", [w_bar, p], [H, g0, G, Gamma_all, Phi_all, c_all, wheels_bar,
+                                                           o_bar, M_o, N_o])
+        H_, g0_, G_, Gamma_, Phi_, c_, wheels_, o_, M_o_, N_o_ = condense(w_mx, p_mx)
     else:
-        condense = ca.Function("rti_condense", [w_bar, p], [N, a, M, Gamma_all, Phi_all, c_all, wheels_bar])
-        N_, a_, M_, Gamma_, Phi_, c_, wheels_ = condense(w_mx, p_mx)
+        condense = ca.Function("rti_condense", [w_bar, p], [N, a, M, Gamma_all, Phi_all, c_all, wheels_bar,
+                                                           o_bar, M_o, N_o])
+        N_, a_, M_, Gamma_, Phi_, c_, wheels_, o_, M_o_, N_o_ = condense(w_mx, p_mx)
         H_, g0_, G_ = ca.mtimes(N_.T, N_), ca.mtimes(N_.T, a_), ca.mtimes(N_.T, M_)
     # Preparation: the condensing, then one LDLᵀ solve for both right-hand sides.
     K = ca.solve(H_, ca.horzcat(g0_, G_), "ldl")
-    packed = [ca.vec(K), ca.vec(H_), g0_, ca.vec(G_), ca.vec(Gamma_), ca.vec(Phi_), c_, wheels_]
-    sizes = [n_u * (1 + nx), n_u * n_u, n_u, n_u * nx, n_x * nx, n_x * n_u, n_x, n_u]
+    packed = [ca.vec(K), ca.vec(H_), g0_, ca.vec(G_), ca.vec(Gamma_), ca.vec(Phi_), c_, wheels_, o_, ca.vec(M_o_),
+              ca.vec(N_o_)]
+    sizes = [n_u * (1 + nx), n_u * n_u, n_u, n_u * nx, n_x * nx, n_x * n_u, n_x, n_u, n_o, n_o * nx, n_o * n_u]
     prepare = ca.Function("rti_linearise", [w_mx, p_mx], [ca.densify(ca.vertcat(*packed))], ["w_bar", "p"],
                           ["data"])
     n_data = int(sum(sizes))
@@ -189,7 +189,8 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
     for size in sizes:
         parts.append(data[offset : offset + size])
         offset += size
-    K_, H_, g0_, G_, Gamma_, Phi_, c_, wheels_ = parts
+    K_, H_, g0_, G_, Gamma_, Phi_, c_, wheels_, o_, M_o_, N_o_ = parts
+    M_o_, N_o_ = ca.reshape(M_o_, n_o, nx), ca.reshape(N_o_, n_o, n_u)
     K_ = ca.reshape(K_, n_u, 1 + nx)
     H_, G_ = ca.reshape(H_, n_u, n_u), ca.reshape(G_, n_u, nx)
     Gamma_, Phi_ = ca.reshape(Gamma_, n_x, nx), ca.reshape(Phi_, n_x, n_u)
@@ -200,7 +201,11 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
     lower, upper = -limit - wheels_, limit - wheels_
     wheels_free = ca.mtimes(W_dm, du_free)
     violated = ca.mmax(ca.fmax(wheels_free - upper, lower - wheels_free)) > 0
-    du_qp, qp_ok = _qp_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit, qp_iterations)
+    o_dx0 = o_ + ca.mtimes(M_o_, dx0)  # the keep-out rows at the measured δx₀, before δU
+    if n_o:
+        violated = ca.logic_or(violated, ca.mmin(o_dx0 + ca.mtimes(N_o_, du_free)) < 0)
+    du_qp, slack, qp_ok = bounded_step(H_, g0_ + ca.mtimes(G_, dx0), W_dm, lower, upper, du_free, limit,
+                                       qp_iterations, ocp.keepout, N_o_, o_dx0, Np)
 
     def updated(du):
         dX = ca.mtimes(Gamma_, dx0) + ca.mtimes(Phi_, du) + c_
@@ -216,7 +221,8 @@ def condensed_functions(ocp: TrackingOcp, qp_iterations: int) -> tuple[ca.Functi
     inputs, names = [data, w_in, x_hat], ["data", "w_bar", "x_hat"]
     feedback = ca.Function("rti_feedback", inputs, [updated(du_free), ca.densify(violated)], names,
                            ["w", "violated"])
-    feedback_qp = ca.Function("rti_feedback_qp", inputs, [updated(du_qp), ca.densify(qp_ok)], names, ["w", "ok"])
+    feedback_qp = ca.Function("rti_feedback_qp", inputs, [updated(du_qp), ca.densify(qp_ok), ca.densify(slack)],
+                              names, ["w", "ok", "slack"])
     return prepare, feedback, feedback_qp, n_data
 
 
@@ -236,8 +242,9 @@ def parameters_function(problem: Problem, ocp: TrackingOcp, reference: Reference
     samples = [reference.function(t + h * j) for j in range(layout.Np + 1)]
     poses = ca.vertcat(*[s[:3] for s in samples])
     inputs = ca.vertcat(*[ocp.model.input_reference(s[3:5]) for s in samples[:-1]])
-    return ca.Function("rti_parameters", [t, x, u_prev], [ca.densify(ca.vertcat(x, poses, inputs, u_prev))],
-                       ["t", "x", "u_prev"], ["p"])
+    world = ca.DM(ocp.keepout.world_values(problem))  # the problem's obstacles and walls, as numbers
+    return ca.Function("rti_parameters", [t, x, u_prev],
+                       [ca.densify(ca.vertcat(x, poses, inputs, u_prev, world))], ["t", "x", "u_prev"], ["p"])
 
 
 def rti_functions(problem: Problem, ocp: TrackingOcp, params: RtiParams) -> tuple[list[ca.Function], int]:
@@ -337,7 +344,7 @@ class RealTimeIteration(PredictiveBase):
         poses, inputs = self.preview(t, reference)
         X, U = self.initial_guess(t, x_guess, poses, inputs)
         self._w_bar = self.ocp.layout.join(X, U)
-        p = self.ocp.parameters(x_guess, poses, inputs, self._u_prev)
+        p = self.ocp.parameters(x_guess, poses, inputs, self._u_prev, self._world)
         self._data = self._linearise(self._w_bar, p)[0].copy()
         self._t_prepared = t
         self.preparation_times.append(time.perf_counter() - started)
@@ -377,15 +384,15 @@ class RealTimeIteration(PredictiveBase):
             self._prepare_for(t, x_hat, reference)
         started = time.perf_counter()
         w, violated = self._feedback(self._data, self._w_bar, x_hat)
-        ok = True
+        ok, slack = True, 0.0
         if violated[0]:
-            w, qp_ok = self._feedback_qp(self._data, self._w_bar, x_hat)
-            ok = bool(qp_ok[0])
+            w, qp_ok, qp_slack = self._feedback_qp(self._data, self._w_bar, x_hat)
+            ok, slack = bool(qp_ok[0]), float(qp_slack[0])
         feedback_time = time.perf_counter() - started
         accepted = ok and bool(np.isfinite(w).all())
         if accepted:
             self._solution, self._solution_t = w.copy(), t
-            command = self._send(self._within_limits(w[self._u_index]), Status.OK, 1, feedback_time)
+            command = self._send(self._within_limits(w[self._u_index]), Status.OK, 1, feedback_time, slack)
         else:
             command = self.fallback(t, Status.FALLBACK, 1, started)
         self._pending = (x_hat, reference, accepted)

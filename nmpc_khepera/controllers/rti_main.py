@@ -71,7 +71,7 @@ static void report(const char* what, double* samples, int n) {{
 }}
 
 int main(void) {{
-  static casadi_real x[N_X], u[2], p[N_P], data[N_DATA], w_bar[N_W], w[N_W], viol, ok, x_next[N_X], t_now;
+  static casadi_real x[N_X], u[2], p[N_P], data[N_DATA], w_bar[N_W], w[N_W], viol, ok, slack, x_next[N_X], t_now;
   static double t_feedback[STEPS], t_prepare[STEPS], t_total[STEPS];
   call_t linearise, prepare, feedback, feedback_qp, parameters, plant;
   SETUP(rti_linearise, linearise); SETUP(rti_prepare, prepare); SETUP(rti_feedback, feedback);
@@ -91,7 +91,7 @@ int main(void) {{
     if (viol != 0) {{
       ++qp_steps;
       feedback_qp.arg[0] = data; feedback_qp.arg[1] = w_bar; feedback_qp.arg[2] = x;
-      feedback_qp.res[0] = w; feedback_qp.res[1] = &ok;
+      feedback_qp.res[0] = w; feedback_qp.res[1] = &ok; feedback_qp.res[2] = &slack;
       rti_feedback_qp(feedback_qp.arg, feedback_qp.res, feedback_qp.iw, feedback_qp.w, feedback_qp.mem);
       if (ok == 0) ++failures;
     }}

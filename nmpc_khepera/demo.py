@@ -10,6 +10,9 @@ Writes into ``out/``:
 * ``sweep-mpc_mismatch/``: the linear MPC family under a plant–model mismatch;
 * ``sweep-thesis_ebcuf/``: the EBCUF tables and the sampled boundary;
 * ``vision/``: every detector on rendered camera frames (annotated PNGs, error table);
+* ``report/`` and ``report.md``: the headline, a reduced linear-vs-nonlinear comparison;
+* ``obstacles/``: the real-time iterations on the waypoint course (the
+  obstacles experiment's ``REDUCED`` grid) with its ``report.md``;
 * ``summary.md``: every table, also printed.
 """
 
@@ -40,11 +43,11 @@ def controller_grid() -> Experiment:
     return Experiment("all_controllers", "every controller on every built-in problem", runs)
 
 
-def _reduced(experiment: Experiment, steps: int | None) -> Experiment:
-    """The experiment file's REDUCED grid (shortened further for smoke tests)."""
+def _reduced(name: str, steps: int | None) -> Experiment:
+    """The built-in experiment file ``name``'s REDUCED grid (shortened further for smoke tests)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("linear_vs_nonlinear", EXPERIMENTS.files()["linear_vs_nonlinear"])
+    spec = importlib.util.spec_from_file_location(name, EXPERIMENTS.files()[name])
     assert spec is not None and spec.loader is not None, "the experiment is a .py file"
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -82,7 +85,7 @@ def run_demo(out: Path, steps: int | None = None, workers: int = 2) -> str:
     out = Path(out)
     started = time.perf_counter()
     experiments = [controller_grid(), *(EXPERIMENTS.load(name) for name in DEMO_EXPERIMENTS)]
-    folders = [_folder(experiment) for experiment in experiments] + ["vision", "report"]
+    folders = [_folder(experiment) for experiment in experiments] + ["vision", "report", "obstacles"]
     # Each part replaces only an earlier demo's part; other files in ``out`` are left alone. Checked before
     # anything runs, so a refusal costs nothing.
     refuse_protected(out)
@@ -104,13 +107,18 @@ def run_demo(out: Path, steps: int | None = None, workers: int = 2) -> str:
         vision = run_vision_demo(scratch, count=12)
     summaries.append("## vision: detectors on synthetic 640×480 frames\n\n" + vision)
     # The headline: a reduced linear-vs-nonlinear comparison with its report.
-    headline = EXPERIMENTS.load("linear_vs_nonlinear")
-    reduced = _reduced(headline, steps)
+    reduced = _reduced("linear_vs_nonlinear", steps)
     results = run_experiment(reduced, workers)
     with atomic_directory(out / "report") as scratch:
         report = write_report(reduced, results, scratch, scratch / "report.md")
     summaries.insert(0, "## Headline: linear vs nonlinear vs flatness (reduced grid)\n\n"
                      + conclusions(_group_results(results)))
+    # Keep-out constraints on the waypoint course: results, figures and a report of their own.
+    course = _reduced("obstacles", steps)
+    results = run_experiment(course, workers)
+    with atomic_directory(out / "obstacles") as scratch:
+        summaries.append(write_results(course, results, scratch))
+        write_report(course, results, scratch / "report", scratch / "report.md")
     summary = "# nmpc_khepera demo\n\n" + "\n".join(summaries)
     jsonio.write_text_atomic(out / "report.md", report.replace("](", "](report/") + _SIGNATURE)
     jsonio.write_text_atomic(out / "summary.md", summary + _SIGNATURE)

@@ -9,6 +9,7 @@ import numpy as np
 
 from .command import Status
 from .model import AXLE_LENGTH_M, SPEED_UNIT_M_S, wrap_angle
+from .references import Point, Waypoints
 from .trajectory import Trajectory
 from .world import BODY_RADIUS_M, Arena, Obstacle, obstacle_clearance
 
@@ -138,7 +139,7 @@ def is_point_target(trajectory: Trajectory, reference_kind: str | None = None) -
     is taken for a point.
     """
     if reference_kind is not None:
-        return reference_kind == "point"
+        return reference_kind == Point.kind
     return bool(np.ptp(trajectory.x_ref) == 0 and np.ptp(trajectory.y_ref) == 0
                 and not np.any(trajectory.v_ref) and not np.any(trajectory.omega_ref))
 
@@ -149,31 +150,96 @@ def at_rest(trajectory: Trajectory) -> np.ndarray:
             & (np.abs(trajectory.v_right_applied) < SPEED_UNIT_M_S))
 
 
-def reached(trajectory: Trajectory, position: np.ndarray | None = None) -> bool:
-    """Whether the run reached its (point) target and stayed there, at rest, for the last second.
+def finish_row(trajectory: Trajectory, position: np.ndarray | None = None) -> int | None:
+    """The row from which the run stays within :data:`REACHED_WITHIN_M` of its target, at rest, to the end.
 
-    True when there is a row k such that from it to the end every position error is below
+    The first row k such that from it to the end every position error is below
     :data:`REACHED_WITHIN_M` and every applied wheel speed below one quantum
-    (:func:`at_rest`), and t_N − t_k ≥ :data:`REACHED_AT_REST_S`.
+    (:func:`at_rest`); None when the last row is not such a row.
 
     Parameters
     ----------
     trajectory : Trajectory
     position : ndarray, optional
-        The position errors, m (by default from :func:`tracking_errors`).
-
-    Returns
-    -------
-    bool
+        The distances to the target, m (by default the position errors of :func:`tracking_errors`).
     """
     if position is None:
         position = tracking_errors(trajectory)["position"]
     good = (position < REACHED_WITHIN_M) & at_rest(trajectory)
     bad = np.flatnonzero(~good)
-    first = bad[-1] + 1 if bad.size else 0
-    if first >= len(trajectory):
-        return False
-    return bool(trajectory.t[-1] - trajectory.t[first] >= REACHED_AT_REST_S - 1e-9)
+    first = int(bad[-1]) + 1 if bad.size else 0
+    return first if first < len(trajectory) else None
+
+
+def time_to_finish(trajectory: Trajectory, position: np.ndarray | None = None) -> float | None:
+    """When the run got to its target for good: t_k at the :func:`finish_row` k, s, if t_N − t_k ≥ 1 s; else None.
+
+    The second at rest (:data:`REACHED_AT_REST_S`) tells a run that finished from one that is passing through.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+    position : ndarray, optional
+        The distances to the target, m (by default the position errors of :func:`tracking_errors`).
+    """
+    first = finish_row(trajectory, position)
+    if first is None or trajectory.t[-1] - trajectory.t[first] < REACHED_AT_REST_S - 1e-9:
+        return None
+    return float(trajectory.t[first])
+
+
+def reached(trajectory: Trajectory, position: np.ndarray | None = None) -> bool:
+    """Whether the run reached its (point) target and stayed there, at rest, for the last second.
+
+    True when it has a :func:`time_to_finish`: a :func:`finish_row` k with t_N − t_k ≥ :data:`REACHED_AT_REST_S`.
+
+    Parameters
+    ----------
+    trajectory : Trajectory
+    position : ndarray, optional
+        The distances to the target, m (by default the position errors of :func:`tracking_errors`).
+
+    Returns
+    -------
+    bool
+    """
+    return time_to_finish(trajectory, position) is not None
+
+
+def end_distance(trajectory: Trajectory, end: tuple[float, float]) -> np.ndarray:
+    """Per row, the distance from the robot to the point ``end`` (x, y), m: a course's last waypoint."""
+    return np.hypot(trajectory.x - end[0], trajectory.y - end[1])
+
+
+def target_distance(trajectory: Trajectory, reference_kind: str | None = None,
+                    end: tuple[float, float] | None = None) -> np.ndarray | None:
+    """Per row, the distance to the point the run must end at rest on, m; None for a trajectory without one.
+
+    A point target's is the position error (:func:`tracking_errors`); a course
+    through waypoints (``end`` given: ``Waypoints.end``) is measured to its last
+    waypoint, not to the moving reference (:func:`end_distance`).
+
+    Raises
+    ------
+    ValueError
+        ``reference_kind`` is ``waypoints`` but no ``end`` is given.
+    """
+    if end is not None:
+        return end_distance(trajectory, end)
+    if reference_kind == Waypoints.kind:
+        raise ValueError("the metrics of a course through waypoints need its end point (Waypoints.end)")
+    if is_point_target(trajectory, reference_kind):
+        return tracking_errors(trajectory)["position"]
+    return None
+
+
+def max_slack(trajectory: Trajectory) -> float | None:
+    """The largest per-step keep-out slack the controller used, m; None without a slack record (NaN rows skipped)."""
+    if trajectory.slack is None:
+        return None
+    slack = np.asarray(trajectory.slack, dtype=float)
+    slack = slack[np.isfinite(slack)]
+    return float(np.max(slack)) if slack.size else None
 
 
 def touched_wall(trajectory: Trajectory, arena: Arena | None, radius: float = BODY_RADIUS_M) -> bool:
@@ -209,7 +275,7 @@ def min_clearance(trajectory: Trajectory, obstacles: Sequence[Obstacle],
 
 
 def outcome(trajectory: Trajectory, reference_kind: str | None = None, arena: Arena | None = None,
-            obstacles: Sequence[Obstacle] = ()) -> Outcome:
+            obstacles: Sequence[Obstacle] = (), end: tuple[float, float] | None = None) -> Outcome:
     """The run's :class:`Outcome`, the first that holds of: diverged, collision, reached, tracking.
 
     Parameters
@@ -221,21 +287,25 @@ def outcome(trajectory: Trajectory, reference_kind: str | None = None, arena: Ar
         ``Problem.arena``; None (an open table): no wall to touch.
     obstacles : sequence of Obstacle
         ``Problem.obstacles``.
+    end : (float, float), optional
+        The last waypoint of a course (``Waypoints.end``), m: the point it ends at rest on.
 
     Returns
     -------
     Outcome
         ``DIVERGED`` if any row has status ``diverged``; ``COLLISION`` if the body
         touched a wall (:func:`touched_wall`) or an obstacle (a :func:`min_clearance`
-        ≤ :data:`CONTACT_TOLERANCE_M`); for a point target ``REACHED`` if
-        :func:`reached`, else ``TRACKING``; ``TRACKING`` for a trajectory.
+        ≤ :data:`CONTACT_TOLERANCE_M`); for a point target or a course ``REACHED``
+        if :func:`reached` (at the point, at the last waypoint: :func:`target_distance`),
+        else ``TRACKING``; ``TRACKING`` for a trajectory.
     """
     if np.any(trajectory.status.astype(str) == Status.DIVERGED.value):
         return Outcome.DIVERGED
     clearance = min_clearance(trajectory, obstacles)
     if touched_wall(trajectory, arena) or (clearance is not None and clearance <= CONTACT_TOLERANCE_M):
         return Outcome.COLLISION
-    if is_point_target(trajectory, reference_kind) and reached(trajectory):
+    target = target_distance(trajectory, reference_kind, end)
+    if target is not None and reached(trajectory, target):
         return Outcome.REACHED
     return Outcome.TRACKING
 
@@ -260,7 +330,7 @@ def _time_in_band(t: np.ndarray, position: np.ndarray, band: float) -> float | N
 def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant: str, dt: float,
                     wheel_limit: float = float("inf"), pose_source: str = "truth",
                     reference_kind: str | None = None, arena: Arena | None = None,
-                    obstacles: Sequence[Obstacle] = ()) -> dict:
+                    obstacles: Sequence[Obstacle] = (), end: tuple[float, float] | None = None) -> dict:
     """The ``metrics.json`` object of a run (docs/design.md §6.5).
 
     Parameters
@@ -283,6 +353,9 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         ``Problem.arena``, for ``outcome``'s ``collision``.
     obstacles : sequence of Obstacle
         ``Problem.obstacles``, for ``outcome``'s ``collision`` and ``min_clearance_m``.
+    end : (float, float), optional
+        A course's last waypoint (``Waypoints.end``, m; needed for reference kind
+        ``waypoints``): its point metrics are measured to it (:func:`target_distance`).
 
     Returns
     -------
@@ -296,13 +369,19 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         (:func:`wheel_sign_changes`) measures chatter near the end,
         ``path_length_m`` (:func:`path_length`) the distance driven,
         ``min_clearance_m`` (:func:`min_clearance`) the smallest gap between the
-        body and an obstacle (None without obstacles). For a
-        point target: ``reached`` (:func:`reached`), ``time_to_5mm_s`` and
-        ``time_to_1mm_s``, the time after which the position error stays below
-        5 mm, 1 mm (None if it never does); these three are None for a
-        trajectory. The loop's phase times, where recorded, give
-        ``feedback_time_*`` and ``prepare_time_*`` (median, p99, over the
-        samples the controller ran).
+        body and an obstacle (None without obstacles), ``max_slack_m``
+        (:func:`max_slack`) the largest keep-out slack used (None without a
+        slack record). For a point target, and for a course through waypoints
+        at its last waypoint (:func:`target_distance`, not the moving
+        reference): ``reached`` (:func:`reached`), ``time_to_5mm_s`` and
+        ``time_to_1mm_s``, the time after which the distance stays below 5 mm,
+        1 mm (None if it never does), ``time_to_finish_s``
+        (:func:`time_to_finish`: from when it stays within 5 mm at rest; None
+        unless reached); these four are None for a trajectory, and a course's
+        ``final_position_error_m`` is its final distance to the last waypoint.
+        Every other error is to the (moving) reference. The loop's phase
+        times, where recorded, give ``feedback_time_*`` and ``prepare_time_*``
+        (median, p99, over the samples the controller ran).
     """
     errors = tracking_errors(trajectory)
     position = errors["position"]
@@ -318,25 +397,27 @@ def compute_metrics(trajectory: Trajectory, problem: str, controller: str, plant
         # null where the loop did not time the phase (a trajectory read from elsewhere)
         phases[f"{phase}_time_median_s"] = float(np.median(values)) if values.size else None
         phases[f"{phase}_time_p99_s"] = float(np.percentile(values, 99)) if values.size else None
-    point = is_point_target(trajectory, reference_kind)
+    target = target_distance(trajectory, reference_kind, end)  # None for a trajectory: no point metrics
     return {
         "problem": problem,
         "controller": controller,
         "plant": plant,
         "steps": len(trajectory) - 1,
         "dt": dt,
-        "outcome": outcome(trajectory, reference_kind, arena, obstacles).value,
+        "outcome": outcome(trajectory, reference_kind, arena, obstacles, end).value,
         "rms_position_error_m": float(np.sqrt(np.mean(position**2))),
         "max_position_error_m": float(np.max(position)),
-        "final_position_error_m": float(position[-1]),
+        "final_position_error_m": float((position if target is None else target)[-1]),
         "final_heading_error_rad": float(errors["theta"][-1]),
         "final_lateral_error_m": float(errors["lateral"][-1]),
         "rms_position_error_tail_m": float(np.sqrt(np.mean(position[tail] ** 2))),
-        "reached": reached(trajectory, position) if point else None,
-        "time_to_5mm_s": _time_in_band(trajectory.t, position, REACHED_WITHIN_M) if point else None,
-        "time_to_1mm_s": _time_in_band(trajectory.t, position, FINE_BAND_M) if point else None,
+        "reached": None if target is None else reached(trajectory, target),
+        "time_to_5mm_s": None if target is None else _time_in_band(trajectory.t, target, REACHED_WITHIN_M),
+        "time_to_1mm_s": None if target is None else _time_in_band(trajectory.t, target, FINE_BAND_M),
+        "time_to_finish_s": None if target is None else time_to_finish(trajectory, target),
         "path_length_m": path_length(trajectory),
         "min_clearance_m": min_clearance(trajectory, obstacles),
+        "max_slack_m": max_slack(trajectory),
         "solve_time_median_s": float(np.median(solve_times)),
         "solve_time_p99_s": float(np.percentile(solve_times, 99)),
         "solve_time_max_s": float(np.max(solve_times)),

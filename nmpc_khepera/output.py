@@ -15,6 +15,7 @@ from .errors import ProblemError
 from .metrics import compute_metrics
 from .plotting import plot_all
 from .problem import Problem
+from .references import Waypoints
 from .trajectory import Trajectory
 from .world import Arena, Obstacle
 
@@ -158,11 +159,13 @@ def run_metrics(problem: Problem, controller: str, trajectory: Trajectory, plant
                 pose_source: str = "truth") -> dict:
     """The metrics object of a run of ``problem`` with ``controller`` (on ``plant``, default the problem's).
 
-    The problem's reference kind and arena give the per-task metrics and ``outcome`` (§6.5).
+    The problem's reference kind and arena give the per-task metrics and ``outcome`` (§6.5); a course's
+    last waypoint, its point metrics.
     """
     return compute_metrics(trajectory, problem.name, controller, plant or problem.plant.value, problem.dt,
                            problem.limits.wheel_speed, pose_source, reference_kind=problem.reference.kind,
-                           arena=problem.arena, obstacles=problem.obstacles)
+                           arena=problem.arena, obstacles=problem.obstacles,
+                           end=problem.reference.end if isinstance(problem.reference, Waypoints) else None)
 
 
 def write_run(directory: Path, trajectory: Trajectory, metrics: dict, title: str, arena: Arena | None = None,

@@ -11,6 +11,11 @@ Each group is a task of one type, judged by its own numbers:
   2 s (chatter), effort;
 * trajectories: tail RMS and maximum position errors, effort.
 
+A group whose problem has obstacles also gets the smallest clearance between
+the body and an obstacle, the largest keep-out slack used, and the time to
+finish (at rest on the target or the last waypoint), and the conclusions name
+each controller's closest approach and its collisions.
+
 A group's table counts the runs of each outcome (reached, tracking,
 diverged, collision, not applicable) instead of folding a diverged run into
 a mean: a mean ± std is over the runs that did not diverge (refused pairs
@@ -62,6 +67,12 @@ COLUMNS = {
         *_SOLVE_COLUMNS,
     ),
 }
+#: The extra columns of a group whose problem has obstacles (same layout as :data:`COLUMNS`).
+OBSTACLE_COLUMNS = (
+    ("min clearance [mm]", "min_clearance_m", 1e3, "{:.2f}"),
+    ("max slack [mm]", "max_slack_m", 1e3, "{:.2f}"),
+    ("time to finish [s]", "time_to_finish_s", 1.0, "{:.2f}"),
+)
 #: The metric a task type's conclusions rank by (lower is better), and its unit's scale and name.
 PRIMARY = {POINT: ("final_position_error_m", 1e3, "final position error", "mm"),
            TRAJECTORY: ("rms_position_error_tail_m", 1e3, "tail RMS error", "mm")}
@@ -153,10 +164,18 @@ def task_type(runs_by_controller: dict[str, list]) -> str:
     return POINT if any(outcome(r.metrics) == REACHED for r in runs) else TRAJECTORY
 
 
+def has_obstacles(runs_by_controller: dict[str, list]) -> bool:
+    """Whether the group's problem has obstacles (a run's ``obstacles``; results without them have none)."""
+    return any(getattr(r, "obstacles", ()) for runs in runs_by_controller.values() for r in runs)
+
+
 def group_table(runs_by_controller: dict[str, list], task: str | None = None) -> str:
-    """One group's table: a row per controller, its outcome counts and mean ± std (n) of the task's metrics."""
+    """One group's table: a row per controller, its outcome counts and mean ± std (n) of the task's metrics.
+
+    A group with obstacles (:func:`has_obstacles`) also gets :data:`OBSTACLE_COLUMNS`.
+    """
     task = task or task_type(runs_by_controller)
-    columns = COLUMNS[task]
+    columns = COLUMNS[task] + (OBSTACLE_COLUMNS if has_obstacles(runs_by_controller) else ())
     header = ("| controller | runs | reached | tracking | diverged | collision | n/a | "
               + " | ".join(c[0] for c in columns) + " |")
     rule = "|---|---:|" + "---:|" * (len(OUTCOMES) + len(columns))
@@ -214,6 +233,21 @@ def _trajectory_line(group: str, by_controller: dict[str, list]) -> str:
     tie = f", tied within one standard deviation with {', '.join(tied)}" if tied else ""
     return (f"- {group}: lowest tail RMS error {best} ({stats[best].mean * 1e3:.2f} mm){tie}; highest {worst} "
             f"({stats[worst].mean * 1e3:.2f} mm)" + _diverged(by_controller) + ".")
+
+
+def _clearance_line(group: str, by_controller: dict[str, list]) -> str:
+    """Per controller of an obstacle group: its smallest clearance over every run (diverged too) and its collisions."""
+    parts = []
+    for name, runs in by_controller.items():
+        ran = [r for r in runs if outcome(r.metrics) != NOT_APPLICABLE]
+        gaps = [g for r in ran if isinstance(g := r.metrics.get("min_clearance_m"), (int, float))]
+        if not gaps:
+            continue
+        collided = sum(outcome(r.metrics) == COLLISION for r in ran)
+        parts.append(f"{name} {min(gaps) * 1e3:.2f} mm" + (f" ({collided}/{len(ran)} collided)" if collided else ""))
+    if not parts:
+        return f"- {group}: no run has a clearance."
+    return f"- {group}: smallest clearance to an obstacle per controller (over every run): " + ", ".join(parts) + "."
 
 
 def _ratio_lines(task: str, groups: dict[str, dict[str, list]]) -> list[str]:
@@ -339,6 +373,9 @@ def conclusions(groups: dict[str, dict[str, list]]) -> str:
         line = _point_line if task == POINT else _trajectory_line
         body = [line(g, by) for g, by in mine.items()] + _ratio_lines(task, mine)
         sections.append(f"### {TASK_TITLES[task]}\n\n" + "\n".join(body) + "\n")
+    obstacles = [_clearance_line(g, by) for g, by in groups.items() if has_obstacles(by)]
+    if obstacles:
+        sections.append("### Obstacles\n\n" + "\n".join(obstacles) + "\n")
     own = holds_own_lines(groups)
     if own:
         sections.append("### Where the linear MPC holds its own\n\n" + "\n".join(own) + "\n")
@@ -488,7 +525,8 @@ _READING = ("Per controller: the number of runs and of each outcome; then mean �
             "the runs that did not diverge, with (n=…) the runs behind each number (a run without the "
             "number, e.g. never within 1 mm, is not among them); — : no such run. The ideal plant is "
             "deterministic: one seed. Not applicable: the controller refuses the task (a θ_ref MPC or a "
-            "trajectory tracker at a point target) and was not run.\n")
+            "trajectory tracker at a point target, a controller without constraints facing obstacles) and was "
+            "not run.\n")
 
 
 def write_report(experiment, results: Sequence, directory: Path, report_path: Path | None = None) -> str:

@@ -250,3 +250,67 @@ def test_min_clearance_is_the_smallest_body_gap_to_any_obstacle_and_contact_is_a
     assert outcome(short, obstacles=posts) is Outcome.TRACKING
     json = jsonio.dumps(compute_metrics(tr, "p", "c", "ideal", 0.5))
     assert '"min_clearance_m": null' in json
+
+
+def course_run(x, x_ref, moving, dt=0.5):
+    """A run along x behind a moving reference at ``x_ref``; the wheels at 0.01 m/s where ``moving``, else at rest."""
+    tr = point_run(x, [0.01 if m else 0.0 for m in moving], dt)
+    tr.x_ref[:] = x_ref
+    tr.v_ref[:] = np.r_[np.diff(x_ref) / dt, 0.0]
+    return tr
+
+
+def test_a_course_gets_the_point_metrics_at_its_last_waypoint_not_at_the_moving_reference():
+    # The reference drives to (0.3, 0) by t = 1.5 s; the robot runs ahead, is within 5 mm of the end from
+    # t = 1 s (of the reference only from t = 1.5 s), within 1 mm from 1.5 s, at rest from 1.5 s.
+    x = [0.0, 0.2, 0.296, 0.2992, 0.2995, 0.2995, 0.2995, 0.2995, 0.2995, 0.2995]
+    x_ref = [0.0, 0.1, 0.2, 0.3, 0.3, 0.3, 0.3, 0.3, 0.3, 0.3]
+    tr = course_run(x, x_ref, [True] * 3 + [False] * 7)
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="waypoints", end=(0.3, 0.0))
+    assert m["time_to_5mm_s"] == 1.0 and m["time_to_1mm_s"] == 1.5
+    assert m["reached"] is True and m["outcome"] == "reached" and m["time_to_finish_s"] == 1.5
+    assert m["final_position_error_m"] == pytest.approx(0.0005)
+    # The trajectory metrics stay on the moving reference.
+    assert m["max_position_error_m"] == pytest.approx(0.1)
+    assert m["rms_position_error_tail_m"] == pytest.approx(0.0005)  # t ≥ 2.25 s
+    # At rest from 4 s only: 0.5 s before the end is not "for good".
+    late = course_run(x, x_ref, [True] * 8 + [False] * 2)
+    m = compute_metrics(late, "p", "c", "ideal", 0.5, reference_kind="waypoints", end=(0.3, 0.0))
+    assert m["reached"] is False and m["time_to_finish_s"] is None and m["time_to_5mm_s"] == 1.0
+    assert m["outcome"] == "tracking"
+    # A trajectory has none of them; a course without its end point is a programming error.
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="sine")
+    assert m["reached"] is m["time_to_5mm_s"] is m["time_to_finish_s"] is None and m["outcome"] == "tracking"
+    with pytest.raises(ValueError, match="end point"):
+        compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="waypoints")
+
+
+def test_a_course_cut_short_is_scored_by_its_distance_to_the_end():
+    # On the moving reference at every row, but the run stops 0.1 m before the last waypoint.
+    tr = course_run([0.0, 0.1, 0.2], [0.0, 0.1, 0.2], [True, True, True])
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="waypoints", end=(0.3, 0.04))
+    assert m["rms_position_error_m"] == 0.0 and m["final_position_error_m"] == pytest.approx(np.hypot(0.1, 0.04))
+    assert m["reached"] is False and m["time_to_5mm_s"] is None and m["time_to_finish_s"] is None
+
+
+def test_run_metrics_gives_a_waypoints_problem_its_end_point():
+    from nmpc_khepera.output import run_metrics
+    from nmpc_khepera.problem import Problem
+    from nmpc_khepera.references import Waypoints
+
+    problem = Problem("course", Waypoints(points=((0.0, 0.0), (0.3, 0.0))), dt=0.5, steps=9)
+    tr = course_run([0.0, 0.2, 0.296, *[0.2995] * 7], [0.0, 0.1, 0.2, *[0.3] * 7], [True] * 3 + [False] * 7)
+    m = run_metrics(problem, "c", tr)
+    assert m["time_to_5mm_s"] == 1.0 and m["time_to_finish_s"] == 1.5 and m["outcome"] == "reached"
+
+
+def test_time_to_finish_of_a_point_target_and_max_slack():
+    # Within 5 mm from t = 1 s, at rest from t = 1.5 s: finished at 1.5 s (as in the hand-computed point run).
+    tr = point_run([0.02, 0.01, 0.004, 0.0008, 0.0005, 0.0, 0.0], [0.01, 0.01, 0.01, 0, 0, 0, 0])
+    m = compute_metrics(tr, "p", "c", "ideal", 0.5, reference_kind="point")
+    assert m["time_to_finish_s"] == 1.5 and m["time_to_5mm_s"] == 1.0
+    assert m["max_slack_m"] is None and '"max_slack_m": null' in jsonio.dumps(m)  # no slack record
+    tr.slack = np.array([0.0, 0.001, np.nan, 0.0003, 0.0, 0.0, 0.0])
+    assert compute_metrics(tr, "p", "c", "ideal", 0.5)["max_slack_m"] == 0.001
+    tr.slack[:] = 0.0
+    assert compute_metrics(tr, "p", "c", "ideal", 0.5)["max_slack_m"] == 0.0

@@ -98,3 +98,27 @@ def test_summary_figures_have_one_marker_per_controller_and_labelled_axes():
     assert (ax.get_xlabel(), ax.get_ylabel()) == ("effort [m²/s]", "tail RMS error [mm]")
     assert summary_figure(trajectories, "point") is None
     plt.close("all")
+
+
+def test_a_group_with_obstacles_gets_clearance_slack_and_finish_columns():
+    from nmpc_khepera.world import Obstacle
+
+    def course(clearances, outcome="reached", slack=0.0):
+        return [SimpleNamespace(metrics={"rms_position_error_tail_m": 1e-3, "min_clearance_m": c, "max_slack_m": slack,
+                                         "time_to_finish_s": 20.0 + i, "outcome": outcome},
+                                trajectory=None, reference_kind="waypoints", obstacles=(Obstacle(0.2, 0.1, 0.02),))
+                for i, c in enumerate(clearances)]
+
+    posts = {"nmpc": course((0.004, 0.006)), "lmpc-qp": course((-0.001,), "collision", 0.002)}
+    table = group_table(posts, "trajectory")
+    header = table.splitlines()[0]
+    assert header.endswith("| min clearance [mm] | max slack [mm] | time to finish [s] |")
+    assert "| nmpc | 2 | 2 | 0 | 0 | 0 | 0 |" in table
+    assert table.splitlines()[2].endswith("| 5.00 ± 1.41 (n=2) | 0.00 ± 0.00 (n=2) | 20.50 ± 0.71 (n=2) |")
+    assert "| lmpc-qp | 1 | 0 | 0 | 0 | 1 | 0 |" in table and "| -1.00 (n=1) | 2.00 (n=1) | 20.00 (n=1) |" in table
+    text = conclusions({"course / ideal": posts})
+    assert ("### Obstacles\n\n- course / ideal: smallest clearance to an obstacle per controller (over every run): "
+            "nmpc 4.00 mm, lmpc-qp -1.00 mm (1/1 collided).") in text
+    # A group without obstacles keeps its table and has no obstacle conclusions.
+    plain = {"a": runs(1.0, 2.0)}
+    assert "clearance" not in group_table(plain, "trajectory") and "### Obstacles" not in conclusions({"g": plain})

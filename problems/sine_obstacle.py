@@ -1,7 +1,7 @@
 """Beyond the thesis: the thesis's sine (problems/sine.py) with a post on the path at t = 5 s, over 20 s."""
 
 from nmpc_khepera import thesis
-from nmpc_khepera.problem import Horizon, Problem, Weights
+from nmpc_khepera.problem import Horizon, Limits, Problem, Weights
 from nmpc_khepera.references import Sine
 from nmpc_khepera.world import Obstacle
 
@@ -18,6 +18,10 @@ PROBLEM = Problem(
     u0=thesis.INITIAL_INPUT,
     horizon=Horizon(Np=20, Nc=19),  # lmpc-qp's; the nonlinear MPCs bring their own
     weights=Weights(Q=thesis.q_case("B", 20), Lambda=thesis.lambda_to_si(thesis.LAMBDA_THESIS)),
+    # 15 cm/s per wheel (ω ≤ 5.7 rad/s), about twice the sine's fastest wheel: room for the detour, while a step
+    # of the 120 ms twin (integer wheel speeds) stays small beside the post. At the actuator's 1 m/s the NMPCs sprinted
+    # and spun in place (|ω| up to 38 rad/s) at the post, touched it and diverged.
+    limits=Limits(wheel_speed=0.15),
     # 2.8 mm left of the path (its normal at t = 5 s is (1, 1)/sqrt 2): the side to pass on is not a tie.
     obstacles=(Obstacle(0.25, 0.004, 0.015),),
 )

@@ -1,7 +1,7 @@
 """Beyond the thesis: a course through six waypoints in a walled arena, around two posts that stand on the path."""
 
 from nmpc_khepera import thesis
-from nmpc_khepera.problem import Horizon, Problem, Weights
+from nmpc_khepera.problem import Horizon, Limits, Problem, Weights
 from nmpc_khepera.references import Waypoints
 from nmpc_khepera.world import Arena, Obstacle
 
@@ -22,6 +22,10 @@ PROBLEM = Problem(
     # enough to see a post and go round it.
     horizon=Horizon(Np=20, Nc=19),
     weights=Weights(Q=thesis.q_case("B", 20), Lambda=thesis.lambda_to_si(thesis.LAMBDA_THESIS)),
+    # 15 cm/s per wheel (ω ≤ 5.7 rad/s), three times the path's speed: room for the detours, while a step of the
+    # 120 ms twin (integer wheel speeds) stays small beside a post. At the actuator's 1 m/s the NMPCs sprinted
+    # and spun in place (|ω| up to 38 rad/s) at the first post, touched it and diverged.
+    limits=Limits(wheel_speed=0.15),
     # 8 cm between the path and every wall: room for the detours (at most 4.5 cm) beside a body of 2.75 cm.
     arena=Arena(-0.08, 0.68, -0.08, 0.48),
     # Each post's centre is 8 mm off the path: following the path would drive into it, so the keep-out

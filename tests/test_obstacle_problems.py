@@ -94,3 +94,36 @@ def test_nmpc_rti_keeps_clear_of_the_first_post_of_the_course():
     post = load_problem("waypoint_course").obstacles[0]
     assert np.hypot(x - post.x, y - post.y).min() >= post.radius + BODY_RADIUS_M  # it went round, not through
     assert x[-1] > post.x + post.radius  # and is past it
+
+
+def test_the_nonlinear_mpcs_damp_turns_among_obstacles_only():
+    from nmpc_khepera.controllers import OBSTACLE_INPUT_RATE_WEIGHT, POINT_INPUT_RATE_WEIGHT, configure
+
+    course = load_problem("waypoint_course")
+    assert configure(course, "nmpc-rti").weights.R == OBSTACLE_INPUT_RATE_WEIGHT
+    assert OBSTACLE_INPUT_RATE_WEIGHT[1] > 0.0
+    assert configure(course, "nmpc-rti", ["obstacles=none"]).weights.R == (0.0, 0.0)
+    assert configure(course, "nmpc-dyn", ["weights.R=2,3"]).weights.R == (2.0, 3.0)  # the user's setting wins
+    assert configure(load_problem("point_to_point"), "nmpc").weights.R == POINT_INPUT_RATE_WEIGHT
+    assert configure(load_problem("sine"), "nmpc").weights.R == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nmpc_rti_goes_round_the_first_post_on_the_120_ms_twin(seed):
+    # At the actuator's 1 m/s per wheel and without the rate weight on ω it spun in place by the post (|ω| up to
+    # 38 rad/s), touched it and diverged by 6.6 s; 7.2 s is past the post (the path meets it at about 5.8 s).
+    problem = load_problem("waypoint_course")
+    post = problem.obstacles[0]
+    result = simulate(problem, "nmpc-rti", plant="khepera", seed=seed, settings={"dt": 0.12, "steps": 60})
+    metrics, trajectory = result.metrics, result.trajectory
+    assert metrics["outcome"] == "tracking" and metrics["min_clearance_m"] >= 0.002
+    assert np.abs(trajectory.omega).max() <= 2 * problem.limits.wheel_speed / problem.model.axle_length + 1e-9
+    assert trajectory.x[-1] > post.x + post.radius  # past the post
+
+
+def test_the_nmpc_grid_adapts_to_settings_given_as_text_as_to_typed_ones():
+    from nmpc_khepera.controllers import configure
+
+    typed = configure(load_problem("waypoint_course"), "nmpc-rti", {"dt": 0.12, "horizon.Np": 12})
+    text = configure(load_problem("waypoint_course"), "nmpc-rti", {"dt": "0.12", "horizon.Np": "12"})
+    assert text == typed and typed.horizon.dt == pytest.approx(0.12) and typed.horizon.Np == 12

@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Sequence
 from ..errors import ProblemError, UnknownNameError
 from ..problem import Problem, with_settings
 from ..references import Point
-from ..settings_text import format_value, parse_assignments
+from ..settings_text import coerce, format_value, parse_assignments
 from .base import Controller
 from .baselines import DynamicFeedbackLinearisation, Kanayama
 from .ebcuf import Ebcuf, EbcufCase
@@ -166,6 +166,8 @@ NMPC_STEP_S = 0.1
 
 #: The nonlinear MPCs' input-rate weights (Rv, Rω) at a point target.
 POINT_INPUT_RATE_WEIGHT = (1.0, 0.1)
+#: Their input-rate weights (Rv, Rω) on a path among obstacles.
+OBSTACLE_INPUT_RATE_WEIGHT = (0.0, 0.1)
 
 
 def nmpc_adapt(problem: Problem, changes: Changes) -> Problem:
@@ -175,15 +177,20 @@ def nmpc_adapt(problem: Problem, changes: Changes) -> Problem:
     freezes as in the linear MPC. The step is never finer than the loop's dt
     (``dt`` as ``changes`` set it); Nc defaults to Np − 1 for a changed Np too.
     """
-    dt, Np = changes.get("dt", problem.dt), changes.get("horizon.Np")
-    if not isinstance(dt, (int, float)) or not isinstance(Np, (int, type(None))):
-        return with_settings(problem, changes)  # a value of the wrong type: with_settings names it
+    # Text ("0.12") converts as with_settings converts it, so the grid adapts to it too; a wrong type fails here.
+    dt = coerce("dt", float, changes["dt"]) if "dt" in changes else problem.dt
+    Np = coerce("horizon.Np", int, changes["horizon.Np"]) if "horizon.Np" in changes else None
     step = max(NMPC_STEP_S, dt)
     if Np is None:
         Np = max(int(math.ceil(NMPC_LOOKAHEAD_S / step - 1e-9)), 1)
     # At a point target an input-rate weight keeps a resumed approach (after the terminal hold,
     # controllers/terminal.py) from turning hard to correct a millimetre (benchmarks/RESULTS.md, issue 17).
-    rate = POINT_INPUT_RATE_WEIGHT if isinstance(problem.reference, Point) else (0.0, 0.0)
+    # Beside a post a rate weight on ω damps the single Gauss-Newton step's limit cycle of turns at ±ω_max
+    # (nmpc-dyn on the ideal course turned at ±5.7 rad/s in place under the first post, then diverged).
+    if isinstance(problem.reference, Point):
+        rate = POINT_INPUT_RATE_WEIGHT
+    else:
+        rate = OBSTACLE_INPUT_RATE_WEIGHT if changes.get("obstacles", problem.obstacles) else (0.0, 0.0)
     own = {"horizon.Np": Np, "horizon.Nc": max(Np - 1, 0), "horizon.dt": float(step),
            "weights.Q": (1000.0, 1000.0, 1.0), "weights.Lambda": (0.1, 0.01), "weights.R": rate}
     return with_settings(problem, {**own, **changes})

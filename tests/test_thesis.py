@@ -85,7 +85,8 @@ def test_thesis_sweeps_are_bit_identical_to_the_goldens(name, every_group_once):
         metrics = {k: v for k, v in result.metrics.items() if k not in TIMING_KEYS}
         assert metrics.pop("pose_source") == "truth"  # added after the goldens: what the errors are measured from
         for key in ("outcome", "reached", "time_to_5mm_s", "time_to_1mm_s", "path_length_m", "effort_m2_s",
-                    "wheel_sign_changes_last_2s"):  # added after the goldens (issue 17)
+                    "wheel_sign_changes_last_2s",  # added after the goldens (issue 17)
+                    "min_clearance_m", "max_slack_m", "time_to_finish_s"):  # and issue 18
             metrics.pop(key)
         expected = dict(golden[result.spec.group, result.spec.label])
         expected.pop("omega_sign_changes_last_2s")  # replaced by wheel_sign_changes_last_2s (issue 17)
